@@ -1,0 +1,87 @@
+"""Step 3, keypoint clustering: mean shift of each model's matches in image space.
+
+Spatially close matches of one model are likely to come from the same instance, so each cluster is
+searched for objects on its own (and on its own worker) in the coarse pass.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import ClusteringConfig
+from .matching import Matches
+
+
+@dataclass
+class Cluster:
+    """A group of matches of one model: ``idx`` into the frame's Matches, with their image points ``xy``
+    and object points ``xyz``. ``id`` is stable for a given input (it seeds the cluster's RANSAC)."""
+    id: int
+    model: int
+    idx: np.ndarray
+    xy: np.ndarray
+    xyz: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return len(self.idx)
+
+
+def mean_shift(points: np.ndarray, radius: float, merge_radius: float, max_iterations: int = 100,
+               tol: float = 0.1) -> np.ndarray:
+    """Flat-kernel mean shift; returns a cluster label (0..C-1) for every point.
+
+    Every point is a seed and climbs to a mode of the point density within ``radius``; modes closer than
+    ``merge_radius`` are merged (the densest first) and each point takes the label of its mode.
+
+    Reference: D. Comaniciu and P. Meer, "Mean shift: a robust approach toward feature space analysis",
+    IEEE PAMI 2002.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    n = len(pts)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    modes = pts.copy()
+    active = np.arange(n)
+    r2 = radius * radius
+    for _ in range(max_iterations):
+        m = modes[active]
+        w = (_sq_dists(m, pts) <= r2).astype(np.float64)
+        new = (w @ pts) / np.maximum(w.sum(axis=1), 1.0)[:, None]
+        moved = np.sum((new - m) ** 2, axis=1) > tol * tol
+        modes[active] = new
+        active = active[moved]
+        if len(active) == 0:
+            break
+    density = (_sq_dists(modes, pts) <= r2).sum(axis=1)
+    centres: list[np.ndarray] = []
+    for i in np.lexsort((np.arange(n), -density)):
+        if not centres or np.min(np.sum((np.array(centres) - modes[i]) ** 2, axis=1)) > merge_radius ** 2:
+            centres.append(modes[i])
+    return np.argmin(_sq_dists(modes, np.array(centres)), axis=1)
+
+
+def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared Euclidean distances between the rows of a (n, d) and b (m, d)."""
+    return np.sum(a * a, axis=1)[:, None] + np.sum(b * b, axis=1)[None, :] - 2.0 * (a @ b.T)
+
+
+def cluster_matches(matches: Matches, config: ClusteringConfig = ClusteringConfig()) -> list[Cluster]:
+    """Mean-shift clusters of each model's matches, dropping clusters under ``config.min_points``.
+
+    Clusters come ordered by model, then by decreasing size, and are numbered in that order.
+    """
+    clusters: list[Cluster] = []
+    models, starts = np.unique(matches.model, return_index=True)
+    ends = np.append(starts[1:], len(matches))
+    for model, a, b in zip(models, starts, ends):
+        if b - a < config.min_points:
+            continue
+        labels = mean_shift(matches.xy[a:b], config.radius, config.merge_radius, config.max_iterations)
+        groups = [np.nonzero(labels == lab)[0] + a for lab in range(labels.max() + 1)]
+        groups = [g for g in groups if len(g) >= config.min_points]
+        groups.sort(key=lambda g: (-len(g), int(g[0])))
+        for g in groups:
+            clusters.append(Cluster(len(clusters), int(model), g, matches.xy[g], matches.xyz[g]))
+    return clusters

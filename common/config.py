@@ -1,0 +1,149 @@
+"""Pipeline configuration: one dataclass per step, with the original MOPED's defaults.
+
+Every value can be overridden from a mapping (``dataflow.yaml``'s ``config:`` section) or from the
+command line (``--set section.key=value``). Unknown sections or keys are rejected by name.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+MATCHER_MODES = ("moped", "simple", "posesec", "brute")
+
+
+class ConfigError(ValueError):
+    """A configuration key or value that does not exist or does not parse."""
+
+
+@dataclass(frozen=True)
+class ExtractionConfig:
+    """OpenCV SIFT parameters (OpenCV's defaults; ``nfeatures = 0`` keeps every keypoint)."""
+    nfeatures: int = 0
+    n_octave_layers: int = 3
+    contrast_threshold: float = 0.04
+    edge_threshold: float = 10.0
+    sigma: float = 1.6
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Feature matching (paper section V-B).
+
+    ``mode``: ``moped`` (one kd-tree over all models, k-ANN, per-model ratio test), ``simple`` (one tree,
+    2-NN), ``posesec`` (one tree per model, 2-NN each) or ``brute`` (exact, per model).
+    ``ratio`` bounds the *squared* distance ratio d1^2 / d2^2, as the original does.
+    """
+    mode: str = "moped"
+    k: int = 8
+    ratio: float = 0.8
+    trees: int = 4
+    checks: int = 32
+    threads: int = 2
+
+
+@dataclass(frozen=True)
+class ClusteringConfig:
+    """Mean shift of each model's matches in image space (flat kernel, pixels)."""
+    radius: float = 200.0
+    merge_radius: float = 20.0
+    min_points: int = 7
+    max_iterations: int = 100
+
+
+@dataclass(frozen=True)
+class RansacConfig:
+    """One RANSAC + Levenberg-Marquardt pass over clusters.
+
+    ``max_error_sq`` is the squared reprojection error (px^2) under which a correspondence is consistent;
+    a hypothesis needs at least ``min_inliers`` of them. ``max_objects`` hypotheses are sought per cluster.
+    """
+    iterations: int = 600
+    lm_iterations: int = 200
+    max_objects: int = 4
+    min_inliers: int = 7
+    max_error_sq: float = 10.0
+    confidence: float = 0.99
+
+
+@dataclass(frozen=True)
+class MergeConfig:
+    """Assignment of matches to pose hypotheses by reprojection (cluster merging and pose filtering).
+
+    A match supports a hypothesis when its squared reprojection error is under ``max_error_sq``; it adds
+    1 / (err^2 + 1) to that hypothesis' score and goes to the supported hypothesis of highest score.
+    Hypotheses left with fewer than ``min_points`` matches or a score under ``min_score`` are dropped.
+    """
+    max_error_sq: float = 4096.0
+    min_points: int = 5
+    min_score: float = 2.0
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """All parameters of the seven steps, plus the RANSAC seed."""
+    extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
+    coarse: RansacConfig = field(default_factory=RansacConfig)
+    merge: MergeConfig = field(default_factory=MergeConfig)
+    fine: RansacConfig = field(default_factory=lambda: RansacConfig(
+        iterations=100, lm_iterations=500, max_objects=1, min_inliers=9, max_error_sq=5.0))
+    filter: MergeConfig = field(default_factory=lambda: MergeConfig(min_points=7, min_score=3.0))
+    seed: int = 0
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "DetectorConfig":
+        """A copy with ``{section: {key: value}}`` or ``{"section.key": value}`` applied."""
+        nested: dict[str, dict[str, Any]] = {}
+        top: dict[str, Any] = {}
+        for key, value in overrides.items():
+            if isinstance(value, Mapping):
+                nested.setdefault(key, {}).update(value)
+            elif "." in key:
+                section, _, name = key.partition(".")
+                nested.setdefault(section, {})[name] = value
+            else:
+                top[key] = value
+        changes: dict[str, Any] = {}
+        for name, value in top.items():
+            if name != "seed":
+                raise ConfigError(f"unknown configuration key '{name}'")
+            changes["seed"] = _coerce(int, value, name)
+        for section, values in nested.items():
+            current = getattr(self, section, None)
+            if not dataclasses.is_dataclass(current):
+                raise ConfigError(f"unknown configuration section '{section}'")
+            fields = {f.name: f for f in dataclasses.fields(current)}
+            sub = {}
+            for name, value in values.items():
+                if name not in fields:
+                    raise ConfigError(f"unknown configuration key '{section}.{name}'")
+                sub[name] = _coerce(type(getattr(current, name)), value, f"{section}.{name}")
+            changes[section] = dataclasses.replace(current, **sub)
+        config = dataclasses.replace(self, **changes)
+        if config.matching.mode not in MATCHER_MODES:
+            raise ConfigError(f"unknown matcher mode '{config.matching.mode}' (choose from {', '.join(MATCHER_MODES)})")
+        return config
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _coerce(kind: type, value: Any, name: str) -> Any:
+    try:
+        if kind is bool and isinstance(value, str):
+            return value.lower() in ("1", "true", "yes", "on")
+        return kind(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"configuration key '{name}' expects {kind.__name__}, got {value!r}") from None
+
+
+def parse_set_options(items: list[str]) -> dict[str, str]:
+    """``["matching.k=30", ...]`` from ``--set`` into ``{"matching.k": "30"}``."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set expects section.key=value, got '{item}'")
+        out[key.strip()] = value.strip()
+    return out

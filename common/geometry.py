@@ -1,0 +1,75 @@
+"""Rigid-transform helpers in OpenCV's calib3d convention.
+
+A pose (rvec, tvec) takes object points X into the camera frame: x_cam = R(rvec) @ X + tvec, with the
+camera's x right, y down, z forward, in metres. Quaternions are (x, y, z, w), scalar last.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def rvec_to_matrix(rvec: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3))[0]
+
+
+def matrix_to_rvec(R: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(R, dtype=np.float64))[0].reshape(3)
+
+
+def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix to a unit quaternion (x, y, z, w) with w >= 0."""
+    R = np.asarray(R, dtype=np.float64)
+    m00, m11, m22 = R[0, 0], R[1, 1], R[2, 2]
+    trace = m00 + m11 + m22
+    if trace > 0:
+        s = 2.0 * np.sqrt(trace + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * np.sqrt(1.0 + m00 - m11 - m22)
+        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif m11 > m22:
+        s = 2.0 * np.sqrt(1.0 + m11 - m00 - m22)
+        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + m22 - m00 - m11)
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Angle of the rotation Ra^T Rb, in degrees."""
+    c = (np.trace(np.asarray(Ra).T @ np.asarray(Rb)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def project_points(K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection of object points X (N, 3): pixels (N, 2) and camera-frame depths (N,)."""
+    R = rvec_to_matrix(rvec)
+    Xc = np.asarray(X, dtype=np.float64) @ R.T + np.asarray(tvec, dtype=np.float64).reshape(1, 3)
+    z = Xc[:, 2]
+    zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    uv = np.empty((len(Xc), 2))
+    uv[:, 0] = K[0, 0] * Xc[:, 0] / zs + K[0, 2]
+    uv[:, 1] = K[1, 1] * Xc[:, 1] / zs + K[1, 2]
+    return uv, z
+
+
+def reprojection_errors_sq(K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
+                           X: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Squared reprojection error (px^2) of each correspondence; infinite for points behind the camera."""
+    proj, z = project_points(K, rvec, tvec, X)
+    err = np.sum((proj - uv) ** 2, axis=1)
+    err[z <= 0] = np.inf
+    return err

@@ -1,0 +1,183 @@
+"""Step 2, feature matching: correspondences between image features and the model database.
+
+Four modes, as compared in the paper (section V-B, Fig. 5, Table II):
+
+- ``moped``: one kd-tree over every model's features, k-ANN; for each model among the k neighbours, the
+  ratio test between its two nearest neighbours, or, when only one of the k is of that model, between that
+  one and the next neighbour in the list. k = 2 is ``simple``; k = infinity is ``posesec``.
+- ``simple``: one kd-tree, 2-NN, ratio test whatever the models of the two neighbours.
+- ``posesec``: one kd-tree per model, 2-NN in each, ratio test per model (POSESEQ's matcher).
+- ``brute``: exact 2-NN per model by dense dot products (the paper's GPU matcher, on the CPU).
+
+Distances are squared Euclidean between unit descriptors; a match passes when d1^2 / d2^2 < ``ratio``.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .config import MatchingConfig
+from .features import Features
+from .models import ModelDatabase, normalized_descriptors
+
+_FLANN_KDTREE = 1
+
+
+@dataclass
+class Matches:
+    """Correspondences of one image: feature ``query`` index, database ``row``, its ``model`` index,
+    image point ``xy`` (M, 2) float32 and object point ``xyz`` (M, 3) float32. Sorted by (model, query)."""
+    query: np.ndarray
+    row: np.ndarray
+    model: np.ndarray
+    xy: np.ndarray
+    xyz: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.query)
+
+    def subset(self, idx: np.ndarray) -> "Matches":
+        return Matches(self.query[idx], self.row[idx], self.model[idx], self.xy[idx], self.xyz[idx])
+
+
+class MatchIndex:
+    """Search structures over one database, built once (a kd-tree build costs ~85 ms at 20k features)."""
+
+    def __init__(self, db: ModelDatabase, config: MatchingConfig):
+        self.db = db
+        self.config = config
+        self._pool = ThreadPoolExecutor(max(1, config.threads)) if config.threads > 1 else None
+        params = dict(algorithm=_FLANN_KDTREE, trees=config.trees)
+        if config.mode in ("moped", "simple") and len(db.descriptors):
+            self._tree = cv2.flann_Index(db.descriptors, params)
+        elif config.mode == "posesec":
+            self._trees = [cv2.flann_Index(db.descriptors[a:b], params) if b - a >= 2 else None
+                           for a, b in zip(db.offsets[:-1], db.offsets[1:])]
+
+    def _parallel(self, fn, queries: np.ndarray):
+        """Run ``fn`` over slices of the queries on the thread pool (FLANN releases the GIL)."""
+        if self._pool is None or len(queries) < 256:
+            return [fn(queries)]
+        parts = np.array_split(queries, self.config.threads)
+        return list(self._pool.map(fn, parts))
+
+    def knn(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """k nearest database rows (Q, k) and squared distances (Q, k) from the shared kd-tree."""
+        k = min(k, len(self.db.descriptors))
+        checks = dict(checks=self.config.checks)
+        out = self._parallel(lambda q: self._tree.knnSearch(q, k, params=checks), queries)
+        return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
+
+
+def _ratio_pass(d1: np.ndarray, d2: np.ndarray, ratio: float) -> np.ndarray:
+    return d1 < ratio * d2
+
+
+def _match_moped(index: MatchIndex, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """k-ANN with the per-model ratio test (the paper's MOPED matcher)."""
+    rows, dists = index.knn(queries, k)
+    rows = rows.astype(np.int64)
+    k = rows.shape[1]
+    if k < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    valid = rows >= 0
+    models = np.where(valid, index.db.model_of_row[np.clip(rows, 0, None)], -1).astype(np.int64)
+    # Group each row's neighbours by model, keeping list order inside a group.
+    order = np.argsort(models * k + np.arange(k), axis=1, kind="stable")
+    sm = np.take_along_axis(models, order, axis=1)
+    first = np.ones_like(sm, dtype=bool)
+    first[:, 1:] = sm[:, 1:] != sm[:, :-1]
+    first &= sm >= 0
+    has_second = np.zeros_like(first)
+    has_second[:, :-1] = first[:, :-1] & (sm[:, 1:] == sm[:, :-1])
+    qi, si = np.nonzero(first)
+    pos = order[qi, si]                          # list position of the model's nearest neighbour
+    second_pos = np.where(has_second[qi, si], order[qi, np.minimum(si + 1, k - 1)], pos + 1)
+    ok = second_pos < k
+    qi, pos, second_pos = qi[ok], pos[ok], second_pos[ok]
+    ok = valid[qi, second_pos] & _ratio_pass(dists[qi, pos], dists[qi, second_pos], index.config.ratio)
+    return qi[ok], rows[qi[ok], pos[ok]]
+
+
+def _match_simple(index: MatchIndex, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rows, dists = index.knn(queries, 2)
+    if rows.shape[1] < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    ok = (rows[:, 1] >= 0) & _ratio_pass(dists[:, 0], dists[:, 1], index.config.ratio)
+    qi = np.nonzero(ok)[0]
+    return qi, rows[qi, 0].astype(np.int64)
+
+
+def _match_posesec(index: MatchIndex, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    checks = dict(checks=index.config.checks)
+    qs, rs = [], []
+    for tree, start in zip(index._trees, index.db.offsets[:-1]):
+        if tree is None:
+            continue
+        out = index._parallel(lambda q, t=tree: t.knnSearch(q, 2, params=checks), queries)
+        rows = np.concatenate([o[0] for o in out])
+        dists = np.concatenate([o[1] for o in out])
+        ok = (rows[:, 1] >= 0) & _ratio_pass(dists[:, 0], dists[:, 1], index.config.ratio)
+        qi = np.nonzero(ok)[0]
+        qs.append(qi)
+        rs.append(rows[qi, 0].astype(np.int64) + start)
+    return (np.concatenate(qs), np.concatenate(rs)) if qs else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+
+
+def exact_two_nearest(queries: np.ndarray, db: ModelDatabase, chunk: int = 1024):
+    """Exact two nearest rows and squared distances of every model, for every query: (Q, M, 2) each.
+
+    Unit vectors: |q - d|^2 = 2 - 2 q.d, so one float32 matrix product per chunk gives all distances.
+    """
+    nq, nm = len(queries), len(db.models)
+    best_rows = np.full((nq, nm, 2), -1, np.int64)
+    best_d = np.full((nq, nm, 2), np.inf, np.float32)
+    for q0 in range(0, nq, chunk):
+        d2 = 2.0 - 2.0 * (queries[q0:q0 + chunk] @ db.descriptors.T)
+        np.maximum(d2, 0.0, out=d2)
+        for m, (a, b) in enumerate(zip(db.offsets[:-1], db.offsets[1:])):
+            if b - a < 2:
+                continue
+            part = d2[:, a:b]
+            two = np.argpartition(part, 1, axis=1)[:, :2]
+            dd = np.take_along_axis(part, two, axis=1)
+            swap = dd[:, 1] < dd[:, 0]
+            two[swap] = two[swap][:, ::-1]
+            dd[swap] = dd[swap][:, ::-1]
+            best_rows[q0:q0 + chunk, m] = two + a
+            best_d[q0:q0 + chunk, m] = dd
+    return best_rows, best_d
+
+
+def _match_brute(index: MatchIndex, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rows, dists = exact_two_nearest(queries, index.db)
+    ok = (rows[:, :, 1] >= 0) & _ratio_pass(dists[:, :, 0], dists[:, :, 1], index.config.ratio)
+    qi, mi = np.nonzero(ok)
+    return qi, rows[qi, mi, 0]
+
+
+def match_features(features: Features, index: MatchIndex) -> Matches:
+    """Correspondences between ``features`` and the database behind ``index``, in ``index.config.mode``."""
+    db = index.db
+    if len(features) == 0 or len(db.descriptors) < 2:
+        return Matches(np.zeros(0, np.int32), np.zeros(0, np.int64), np.zeros(0, np.int32),
+                       np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32))
+    queries = normalized_descriptors(features.descriptors)
+    mode = index.config.mode
+    if mode == "moped":
+        qi, rows = _match_moped(index, queries, index.config.k)
+    elif mode == "simple":
+        qi, rows = _match_simple(index, queries)
+    elif mode == "posesec":
+        qi, rows = _match_posesec(index, queries)
+    elif mode == "brute":
+        qi, rows = _match_brute(index, queries)
+    else:
+        raise ValueError(f"unknown matcher mode '{mode}'")
+    model = db.model_of_row[rows]
+    order = np.lexsort((qi, model))
+    qi, rows, model = qi[order].astype(np.int32), rows[order], model[order].astype(np.int32)
+    return Matches(qi, rows, model, features.xy[qi], db.points[rows])

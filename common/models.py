@@ -1,0 +1,224 @@
+"""The model database: 3D object models made of points with SIFT descriptors.
+
+A model is a set of 3D points in its own frame (metres), each with a 128-byte SIFT descriptor (uint8,
+OpenCV's scale: the L2-normalised descriptor times 512, saturated), a name and a bounding box.
+A folder of model files is a database. Two file formats are read:
+
+- ``*.moped.npz``: the native format (uncompressed numpy arrays, loads in milliseconds);
+- ``*.moped.xml``: the original MOPED's XML (``<Model name=...><Points><Point p3d=... desc=...>``).
+"""
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+NATIVE_SUFFIX = ".moped.npz"
+XML_SUFFIX = ".moped.xml"
+FORMAT_VERSION = 1
+DESCRIPTOR_SCALE = 512.0
+
+
+class ModelError(ValueError):
+    """A model file that cannot be read; the message names the file and the fault."""
+
+
+@dataclass
+class Model:
+    """One object model: ``points`` (N, 3) float32 metres, ``descriptors`` (N, 128) uint8."""
+    name: str
+    points: np.ndarray
+    descriptors: np.ndarray
+    bbox: np.ndarray = None  # (2, 3): min corner, max corner
+
+    def __post_init__(self):
+        self.points = np.ascontiguousarray(self.points, dtype=np.float32).reshape(-1, 3)
+        self.descriptors = np.ascontiguousarray(self.descriptors, dtype=np.uint8).reshape(-1, 128)
+        if len(self.points) != len(self.descriptors):
+            raise ValueError(f"model {self.name}: {len(self.points)} points but {len(self.descriptors)} descriptors")
+        if self.bbox is None:
+            self.bbox = (np.stack([self.points.min(0), self.points.max(0)]) if len(self.points)
+                         else np.zeros((2, 3), np.float32))
+        self.bbox = np.asarray(self.bbox, dtype=np.float32).reshape(2, 3)
+
+    @property
+    def nbytes(self) -> int:
+        return self.points.nbytes + self.descriptors.nbytes + self.bbox.nbytes
+
+    def bbox_corners(self) -> np.ndarray:
+        """The eight corners (8, 3) of the bounding box, in the order cv2 box drawing expects."""
+        lo, hi = self.bbox
+        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])],
+                        dtype=np.float32)
+
+
+def descriptors_to_uint8(desc: np.ndarray) -> np.ndarray:
+    """Float SIFT descriptors (any positive scale) to OpenCV's uint8 storage: unit norm x 512, saturated."""
+    desc = np.asarray(desc, dtype=np.float32)
+    norms = np.linalg.norm(desc, axis=1, keepdims=True)
+    norms[norms == 0] = 1.0
+    return np.clip(np.rint(desc / norms * DESCRIPTOR_SCALE), 0, 255).astype(np.uint8)
+
+
+def normalized_descriptors(desc: np.ndarray) -> np.ndarray:
+    """uint8 (or float) descriptors as L2-normalised float32 rows, the space all matchers work in."""
+    out = np.asarray(desc, dtype=np.float32)
+    norms = np.linalg.norm(out, axis=1, keepdims=True)
+    norms[norms == 0] = 1.0
+    return out / norms
+
+
+def read_xml_model(path: str | Path) -> Model:
+    """Parse the original MOPED XML format."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ModelError(f"model file {path}: {exc.strerror or exc}") from None
+    if b"<!DOCTYPE" in data or b"<!ENTITY" in data:  # entities need a DTD: refusing it stops expansion attacks
+        raise ModelError(f"model file {path}: DTD or entity declarations are not allowed")
+    try:
+        root = ET.fromstring(data)
+    except ET.ParseError as exc:
+        raise ModelError(f"model file {path}: not well-formed XML ({exc})") from None
+    if root.tag != "Model" or not root.get("name"):
+        raise ModelError(f"model file {path}: root element must be <Model name=...>")
+    points, descs = [], []
+    for i, point in enumerate(root.iter("Point")):
+        try:
+            xyz = np.array(point.get("p3d", "").split(), dtype=np.float32)
+            desc = np.array(point.get("desc", "").split(), dtype=np.float32)
+        except ValueError:
+            raise ModelError(f"model file {path}: Point {i} has non-numeric p3d or desc") from None
+        if xyz.shape != (3,) or desc.shape != (128,):
+            raise ModelError(f"model file {path}: Point {i} needs 3 p3d and 128 desc values, "
+                             f"has {xyz.size} and {desc.size}")
+        if not (np.isfinite(xyz).all() and np.isfinite(desc).all()):
+            raise ModelError(f"model file {path}: Point {i} has non-finite values")
+        points.append(xyz)
+        descs.append(desc)
+    if not points:
+        raise ModelError(f"model file {path}: no <Point> elements")
+    return Model(root.get("name"), np.stack(points), descriptors_to_uint8(np.stack(descs)))
+
+
+def write_xml_model(model: Model, path: str | Path) -> None:
+    """Write the original MOPED XML format (descriptors as unit-norm floats)."""
+    root = ET.Element("Model", name=model.name, version="moped-flow")
+    pts = ET.SubElement(root, "Points")
+    for xyz, desc in zip(model.points, normalized_descriptors(model.descriptors)):
+        ET.SubElement(pts, "Point", p3d=" ".join(f"{v:.6f}" for v in xyz), nviews="0", avg_err="0",
+                      color="0 0 0", desc_type="SIFT", desc=" ".join(f"{v:.6f}" for v in desc))
+    ET.ElementTree(root).write(path, encoding="unicode")
+
+
+def write_native_model(model: Model, directory: str | Path) -> Path:
+    """Save ``model`` as ``DIR/NAME.moped.npz`` and return the path."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"{model.name}{NATIVE_SUFFIX}"
+    with open(path, "wb") as f:
+        np.savez(f, format_version=np.int32(FORMAT_VERSION), name=np.array(model.name),
+                 points=model.points, descriptors=model.descriptors, bbox=model.bbox)
+    return path
+
+
+def read_native_model(path: str | Path) -> Model:
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            version = int(data["format_version"])
+            if version != FORMAT_VERSION:
+                raise ModelError(f"model file {path}: format version {version}, expected {FORMAT_VERSION}")
+            arrays = {k: data[k] for k in ("name", "points", "descriptors", "bbox")}
+    except ModelError:
+        raise
+    except KeyError as exc:
+        raise ModelError(f"model file {path}: missing array {exc}") from None
+    except Exception as exc:  # zip, npy header or pickle refusal: all mean a malformed file
+        raise ModelError(f"model file {path}: not a native model ({type(exc).__name__}: {exc})") from None
+    try:
+        if arrays["descriptors"].dtype != np.uint8 or arrays["descriptors"].ndim != 2 \
+                or arrays["descriptors"].shape[1] != 128:
+            raise ValueError(f"descriptors must be (N, 128) uint8, got {arrays['descriptors'].shape} "
+                             f"{arrays['descriptors'].dtype}")
+        return Model(str(arrays["name"]), arrays["points"], arrays["descriptors"], arrays["bbox"])
+    except ValueError as exc:
+        raise ModelError(f"model file {path}: {exc}") from None
+
+
+def read_model(path: str | Path) -> Model:
+    """Read one model file of either format, chosen by its suffix."""
+    name = str(path)
+    if name.endswith(NATIVE_SUFFIX):
+        return read_native_model(path)
+    if name.endswith(".xml"):
+        return read_xml_model(path)
+    raise ModelError(f"model file {path}: unknown format (expected {NATIVE_SUFFIX} or {XML_SUFFIX})")
+
+
+@dataclass
+class ModelDatabase:
+    """The models a detector knows, with their descriptors stacked for matching.
+
+    ``descriptors`` (F, 128) float32 unit rows over all models, ``model_of_row`` (F,) the model index of
+    each row and ``offsets`` (M + 1,) where each model's rows start.
+    """
+    models: list[Model]
+    descriptors: np.ndarray = field(init=False, repr=False)
+    model_of_row: np.ndarray = field(init=False, repr=False)
+    offsets: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        names = [m.name for m in self.models]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ModelError(f"model database: duplicate model names {', '.join(dup)}")
+        counts = np.array([len(m.points) for m in self.models], dtype=np.int64)
+        self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.model_of_row = np.repeat(np.arange(len(self.models), dtype=np.int32), counts)
+        self.descriptors = normalized_descriptors(
+            np.concatenate([m.descriptors for m in self.models]) if self.models else np.zeros((0, 128), np.uint8))
+        self.points = (np.concatenate([m.points for m in self.models]) if self.models
+                       else np.zeros((0, 3), np.float32))
+
+    @property
+    def names(self) -> list[str]:
+        return [m.name for m in self.models]
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+def model_files(directory: str | Path) -> list[Path]:
+    """Model files (native and XML) in a folder, sorted by file name."""
+    directory = Path(directory)
+    return sorted(p for p in directory.iterdir() if p.name.endswith(NATIVE_SUFFIX) or p.name.endswith(XML_SUFFIX))
+
+
+def load_database(source: str | Path | list) -> tuple[ModelDatabase, list[str]]:
+    """Load every model in a folder (or a list of files); returns the database and one error line per bad file.
+
+    Models are ordered by name so that a database's content, not its file listing, fixes its order.
+    """
+    if isinstance(source, (str, Path)):
+        source = Path(source)
+        if not source.is_dir():
+            raise ModelError(f"model database {source}: not a folder")
+        files = model_files(source)
+    else:
+        files = [Path(p) for p in source]
+    models, errors = {}, []
+    for path in files:
+        try:
+            model = read_model(path)
+        except ModelError as exc:
+            errors.append(str(exc))
+            continue
+        if model.name in models:
+            errors.append(f"model file {path}: model '{model.name}' already loaded from another file, skipped")
+            continue
+        models[model.name] = model
+    return ModelDatabase([models[n] for n in sorted(models)]), errors

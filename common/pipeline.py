@@ -1,0 +1,106 @@
+"""The seven MOPED steps in one process: ``Detector.detect(image)``.
+
+The zenoh stages (``stages/``) call the very same step functions, one per process; this module is the
+reference composition and what ``moped detect`` runs.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import Camera
+from .clustering import cluster_matches
+from .config import DetectorConfig
+from .features import extract_features, to_gray
+from .geometry import matrix_to_quaternion, reprojection_errors_sq, rvec_to_matrix
+from .matching import MatchIndex, Matches, match_features
+from .merging import filter_poses, merge_clusters
+from .models import ModelDatabase
+from .pose import Hypothesis, estimate_poses
+
+STEPS = ("extract", "match", "cluster", "coarse", "merge", "fine", "filter")
+
+
+@dataclass
+class Detection:
+    """One recognised object instance: (R, t) take model points into the OpenCV camera frame (metres)."""
+    model: str
+    rvec: np.ndarray
+    tvec: np.ndarray
+    score: float
+    inliers: int
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        """Rotation as (x, y, z, w), scalar last."""
+        return matrix_to_quaternion(rvec_to_matrix(self.rvec))
+
+    def to_json(self) -> dict:
+        return {"model": self.model, "t": [float(v) for v in self.tvec],
+                "q": [float(v) for v in self.quaternion], "score": float(self.score), "inliers": int(self.inliers)}
+
+
+@dataclass
+class DetectionResult:
+    """Objects found in one image, with the time each step took (ms) and the correspondence counts."""
+    objects: list[Detection]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def latency_ms(self) -> float:
+        return sum(self.timings_ms.values())
+
+
+def to_detections(db: ModelDatabase, matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,
+                  inlier_error_sq: float) -> list[Detection]:
+    """Final hypotheses as named detections; ``inliers`` counts support under the fine pass's error bound."""
+    out = []
+    for h in hypotheses:
+        err = reprojection_errors_sq(K, h.rvec, h.tvec, matches.xyz[h.support], matches.xy[h.support])
+        out.append(Detection(db.models[h.model].name, h.rvec, h.tvec, h.score, int(np.sum(err < inlier_error_sq))))
+    return out
+
+
+class Detector:
+    """Recognition and pose estimation of every instance of the database's models in an image."""
+
+    def __init__(self, db: ModelDatabase, camera: Camera, config: DetectorConfig = DetectorConfig()):
+        self.db = db
+        self.camera = camera
+        self.config = config
+        self.index = MatchIndex(db, config.matching)
+
+    def detect(self, image: np.ndarray) -> DetectionResult:
+        """Run the seven steps on one decoded image (grayscale or BGR)."""
+        cfg, K = self.config, self.camera.K
+        timings: dict[str, float] = {}
+        clock = time.perf_counter()
+
+        def lap(step: str) -> None:
+            nonlocal clock
+            now = time.perf_counter()
+            timings[step] = (now - clock) * 1000.0
+            clock = now
+
+        features = extract_features(to_gray(image), cfg.extraction, self.camera)
+        lap("extract")
+        matches = match_features(features, self.index)
+        lap("match")
+        clusters = cluster_matches(matches, cfg.clustering)
+        lap("cluster")
+        coarse = estimate_poses(clusters, K, cfg.coarse, cfg.seed, pass_index=0)
+        lap("coarse")
+        merged = merge_clusters(matches, coarse, K, cfg.merge)
+        lap("merge")
+        fine = estimate_poses(merged, K, cfg.fine, cfg.seed, pass_index=1)
+        lap("fine")
+        final = filter_poses(matches, fine, K, cfg.filter)
+        objects = to_detections(self.db, matches, final, K, cfg.fine.max_error_sq)
+        lap("filter")
+        counts = {"features": len(features), "matches": len(matches),
+                  "clustered": int(sum(c.size for c in clusters)), "clusters": len(clusters),
+                  "coarse": len(coarse), "merged": len(merged), "final_matches": int(sum(o.inliers for o in objects))}
+        return DetectionResult(objects, timings, counts)

@@ -1,0 +1,189 @@
+"""The ``moped`` command: detect, model, bench (and the graph's launch/worker, see launcher.graph)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from common.camera import Camera, CameraError, load_camera, parse_intrinsics
+from common.config import ConfigError, DetectorConfig, MATCHER_MODES, parse_set_options
+from common.features import ImageError, read_image
+from common.models import ModelError, load_database, read_model, write_native_model
+from common.pipeline import Detection, DetectionResult, Detector
+
+
+def fail(message: str) -> "NoReturn":  # noqa: F821
+    print(f"moped: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def add_detector_options(p: argparse.ArgumentParser, models_required: bool = True) -> None:
+    """Options shared by ``detect`` and ``launch``: models, camera, seed, matcher, --set overrides."""
+    p.add_argument("--models", required=models_required, help="folder of model files (the database)")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--camera", help="ROS camera_info YAML file")
+    cam.add_argument("--intrinsics", help="fx,fy,cx,cy (no distortion)")
+    p.add_argument("--seed", type=int, default=None, help="RANSAC seed (default 0)")
+    p.add_argument("--matcher", choices=MATCHER_MODES, default=None, help="matching mode (default moped)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one configuration value, e.g. --set matching.k=30")
+
+
+def camera_from_args(args) -> Camera | None:
+    try:
+        if args.camera:
+            return load_camera(args.camera)
+        if args.intrinsics:
+            return parse_intrinsics(args.intrinsics)
+    except CameraError as exc:
+        fail(str(exc))
+    return None
+
+
+def config_from_args(args, base: DetectorConfig = DetectorConfig()) -> DetectorConfig:
+    overrides: dict = parse_set_options(args.set)
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if args.matcher is not None:
+        overrides["matching.mode"] = args.matcher
+    try:
+        return base.with_overrides(overrides)
+    except ConfigError as exc:
+        fail(str(exc))
+
+
+def load_models_or_fail(path: str):
+    try:
+        db, errors = load_database(path)
+    except ModelError as exc:
+        fail(str(exc))
+    for line in errors:
+        print(f"moped: warning: {line}", file=sys.stderr)
+    if not db.models:
+        fail(f"model database {path}: no loadable models")
+    return db
+
+
+def format_result(image: str, result: DetectionResult, as_json: bool) -> str:
+    """One image's result: the original MOPED's text form, or exactly one JSON line."""
+    if as_json:
+        return json.dumps({"image": image, "objects": [o.to_json() for o in result.objects],
+                           "latency_ms": round(result.latency_ms, 3),
+                           "timings_ms": {k: round(v, 3) for k, v in result.timings_ms.items()}})
+    lines = [f"{image}: Found {len(result.objects)} objects"]
+    for o in result.objects:
+        t, q = o.tvec, o.quaternion
+        lines.append(f"  {o.model}  translation [{t[0]:.6g} {t[1]:.6g} {t[2]:.6g}]  "
+                     f"quaternion [{q[0]:.6g} {q[1]:.6g} {q[2]:.6g} {q[3]:.6g}]  score {o.score:.2f}")
+    return "\n".join(lines)
+
+
+def cmd_detect(args) -> int:
+    camera = camera_from_args(args)
+    if camera is None:
+        fail("detect needs --camera or --intrinsics")
+    config = config_from_args(args)
+    detector = Detector(load_models_or_fail(args.models), camera, config)
+    if args.overlay:
+        from common.overlay import draw_detections
+        Path(args.overlay).mkdir(parents=True, exist_ok=True)
+    status = 0
+    for path in args.images:
+        try:
+            image = read_image(path)
+            result = detector.detect(image)
+        except ImageError as exc:
+            print(f"moped: error: {exc}", file=sys.stderr)
+            status = 1
+            continue
+        print(format_result(path, result, args.json), flush=True)
+        if args.overlay:
+            import cv2
+            out = Path(args.overlay) / (Path(path).stem + ".png")
+            cv2.imwrite(str(out), draw_detections(image, result.objects, detector.db, camera))
+    return status
+
+
+def cmd_model_import(args) -> int:
+    status = 0
+    for path in args.files:
+        try:
+            model = read_model(path)
+        except ModelError as exc:
+            print(f"moped: error: {exc}", file=sys.stderr)
+            status = 1
+            continue
+        out = write_native_model(model, args.out)
+        print(f"{model.name}: {len(model.points)} features -> {out}")
+    return status
+
+
+def cmd_model_list(args) -> int:
+    db = load_models_or_fail(args.dir)
+    print(f"{'model':<20} {'features':>9} {'bytes':>10}")
+    for m in db.models:
+        print(f"{m.name:<20} {len(m.points):>9} {m.nbytes:>10}")
+    print(f"{len(db.models)} models, {len(db.descriptors)} features, {sum(m.nbytes for m in db.models)} bytes")
+    return 0
+
+
+def cmd_model_build_planar(args) -> int:
+    from common.builders import build_planar_model
+    try:
+        image = read_image(args.image)
+        model = build_planar_model(image, args.width, args.name)
+    except (ImageError, ValueError) as exc:
+        fail(str(exc))
+    out = write_native_model(model, args.out)
+    w, h = model.bbox[1, :2] - model.bbox[0, :2]
+    print(f"{model.name}: {len(model.points)} features, card {w:.3f} x {h:.3f} m -> {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="moped", description="MOPED object recognition and pose estimation")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("detect", help="detect objects in images, in one process")
+    add_detector_options(p)
+    p.add_argument("--json", action="store_true", help="one JSON object per line per image")
+    p.add_argument("--overlay", metavar="DIR", help="write each image with the detections drawn")
+    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.set_defaults(func=cmd_detect)
+
+    model = sub.add_parser("model", help="model database tools").add_subparsers(dest="model_command", required=True)
+    p = model.add_parser("import", help="convert model files (MOPED XML) to the native format")
+    p.add_argument("files", nargs="+")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_model_import)
+    p = model.add_parser("list", help="list the models in a database folder")
+    p.add_argument("dir")
+    p.set_defaults(func=cmd_model_list)
+    build = model.add_parser("build", help="build a model").add_subparsers(dest="shape", required=True)
+    p = build.add_parser("planar", help="a flat card whose front face is an image")
+    p.add_argument("--image", required=True)
+    p.add_argument("--width", type=float, required=True, help="card width in metres")
+    p.add_argument("--name", required=True)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_model_build_planar)
+
+    try:
+        from launcher import graph
+    except ImportError:
+        graph = None
+    if graph is not None:
+        graph.add_commands(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args) or 0
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
