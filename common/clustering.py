@@ -29,21 +29,24 @@ class Cluster:
 
 
 def mean_shift(points: np.ndarray, radius: float, merge_radius: float, max_iterations: int = 100,
-               tol: float = 0.1) -> np.ndarray:
+               tol: float = 0.5) -> np.ndarray:
     """Flat-kernel mean shift; returns a cluster label (0..C-1) for every point.
 
-    Every point is a seed and climbs to a mode of the point density within ``radius``; modes closer than
-    ``merge_radius`` are merged (the densest first) and each point takes the label of its mode.
+    Seeds (one per occupied cell of a grid of ``merge_radius`` cells, at the mean of its points) climb to
+    modes of the point density within ``radius``; modes closer than ``merge_radius`` are merged, the
+    densest first, and every point takes the label of the mode nearest to it.
 
     Reference: D. Comaniciu and P. Meer, "Mean shift: a robust approach toward feature space analysis",
-    IEEE PAMI 2002.
+    IEEE PAMI 2002 (grid seeding as in scikit-learn's ``bin_seeding``).
     """
     pts = np.asarray(points, dtype=np.float64)
-    n = len(pts)
-    if n == 0:
+    if len(pts) == 0:
         return np.zeros(0, np.int64)
-    modes = pts.copy()
-    active = np.arange(n)
+    cells, inverse = np.unique(np.floor(pts / merge_radius).astype(np.int64), axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    counts = np.bincount(inverse, minlength=len(cells)).astype(np.float64)
+    modes = np.stack([np.bincount(inverse, pts[:, d], len(cells)) for d in range(2)], axis=1) / counts[:, None]
+    active = np.arange(len(modes))
     r2 = radius * radius
     for _ in range(max_iterations):
         m = modes[active]
@@ -56,10 +59,10 @@ def mean_shift(points: np.ndarray, radius: float, merge_radius: float, max_itera
             break
     density = (_sq_dists(modes, pts) <= r2).sum(axis=1)
     centres: list[np.ndarray] = []
-    for i in np.lexsort((np.arange(n), -density)):
+    for i in np.lexsort((np.arange(len(modes)), -density)):
         if not centres or np.min(np.sum((np.array(centres) - modes[i]) ** 2, axis=1)) > merge_radius ** 2:
             centres.append(modes[i])
-    return np.argmin(_sq_dists(modes, np.array(centres)), axis=1)
+    return np.argmin(_sq_dists(pts, np.array(centres)), axis=1)
 
 
 def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:

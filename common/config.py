@@ -35,7 +35,7 @@ class MatchingConfig:
     ``ratio`` bounds the *squared* distance ratio d1^2 / d2^2, as the original does.
     """
     mode: str = "moped"
-    k: int = 8
+    k: int = 4
     ratio: float = 0.8
     trees: int = 4
     checks: int = 32
@@ -58,7 +58,7 @@ class RansacConfig:
     ``max_error_sq`` is the squared reprojection error (px^2) under which a correspondence is consistent;
     a hypothesis needs at least ``min_inliers`` of them. ``max_objects`` hypotheses are sought per cluster.
     """
-    iterations: int = 600
+    iterations: int = 100
     lm_iterations: int = 200
     max_objects: int = 4
     min_inliers: int = 7
@@ -72,11 +72,14 @@ class MergeConfig:
 
     A match supports a hypothesis when its squared reprojection error is under ``max_error_sq``; it adds
     1 / (err^2 + 1) to that hypothesis' score and goes to the supported hypothesis of highest score.
-    Hypotheses left with fewer than ``min_points`` matches or a score under ``min_score`` are dropped.
+    Hypotheses left with fewer than ``min_points`` matches or a score under ``min_score`` are dropped, and
+    (pose filtering) so is one with more than ``max_inside`` of its matches inside the silhouette of a
+    stronger hypothesis of the same model (1.0 turns this off).
     """
     max_error_sq: float = 4096.0
     min_points: int = 5
     min_score: float = 2.0
+    max_inside: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -89,7 +92,7 @@ class DetectorConfig:
     merge: MergeConfig = field(default_factory=MergeConfig)
     fine: RansacConfig = field(default_factory=lambda: RansacConfig(
         iterations=100, lm_iterations=500, max_objects=1, min_inliers=9, max_error_sq=5.0))
-    filter: MergeConfig = field(default_factory=lambda: MergeConfig(min_points=7, min_score=3.0))
+    filter: MergeConfig = field(default_factory=lambda: MergeConfig(min_points=7, min_score=3.0, max_inside=0.5))
     seed: int = 0
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> "DetectorConfig":

@@ -9,11 +9,12 @@ under ``min_score``); the survivors' matches are the merged clusters (step 5) or
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from .clustering import Cluster
 from .config import MergeConfig
-from .geometry import reprojection_errors_sq
+from .geometry import project_points, reprojection_errors_sq
 from .matching import Matches
 from .pose import Hypothesis
 
@@ -62,7 +63,37 @@ def merge_clusters(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray
             for i, h in enumerate(merged)]
 
 
+def inside_silhouette(K: np.ndarray, h: Hypothesis, corners: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Which image points ``uv`` lie inside the convex hull of the hypothesis' projected bounding box."""
+    proj, z = project_points(K, h.rvec, h.tvec, corners)
+    if np.any(z <= 0):
+        return np.zeros(len(uv), bool)
+    hull = cv2.convexHull(proj.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+    edges = np.roll(hull, -1, axis=0) - hull
+    rel = uv[:, None, :] - hull[None, :, :]
+    cross = edges[None, :, 0] * rel[:, :, 1] - edges[None, :, 1] * rel[:, :, 0]
+    return np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)
+
+
+def drop_explained(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray, corners: list[np.ndarray],
+                   max_inside: float) -> list[Hypothesis]:
+    """Drop a hypothesis when more than ``max_inside`` of its matches fall inside the silhouette of a
+    higher-scoring hypothesis of the same model: two instances of one model cannot both show there, so
+    the weaker is a mirror of the stronger's repeated texture, not a second object."""
+    kept: list[Hypothesis] = []
+    for h in sorted(hypotheses, key=lambda h: (h.model, -h.score)):
+        uv = matches.xy[h.support].astype(np.float64)
+        if not any(k.model == h.model and inside_silhouette(K, k, corners[h.model], uv).mean() > max_inside
+                   for k in kept):
+            kept.append(h)
+    return kept
+
+
 def filter_poses(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,
-                 config: MergeConfig) -> list[Hypothesis]:
-    """Step 7: the final objects, after duplicate hypotheses of one instance are merged away."""
-    return assign_matches(matches, hypotheses, K, config)
+                 config: MergeConfig, corners: list[np.ndarray] | None = None) -> list[Hypothesis]:
+    """Step 7: the final objects, after duplicate hypotheses of one instance are merged away and weaker
+    hypotheses inside a stronger one's silhouette (given the models' bounding-box ``corners``) dropped."""
+    final = assign_matches(matches, hypotheses, K, config)
+    if corners is None or config.max_inside >= 1.0:
+        return final
+    return drop_explained(matches, final, K, corners, config.max_inside)

@@ -72,6 +72,7 @@ class Detector:
         self.camera = camera
         self.config = config
         self.index = MatchIndex(db, config.matching)
+        self.corners = [m.bbox_corners() for m in db.models]
 
     def detect(self, image: np.ndarray) -> DetectionResult:
         """Run the seven steps on one decoded image (grayscale or BGR)."""
@@ -97,7 +98,7 @@ class Detector:
         lap("merge")
         fine = estimate_poses(merged, K, cfg.fine, cfg.seed, pass_index=1)
         lap("fine")
-        final = filter_poses(matches, fine, K, cfg.filter)
+        final = filter_poses(matches, fine, K, cfg.filter, self.corners)
         objects = to_detections(self.db, matches, final, K, cfg.fine.max_error_sq)
         lap("filter")
         counts = {"features": len(features), "matches": len(matches),
