@@ -38,7 +38,7 @@ class MatchingConfig:
     k: int = 4
     ratio: float = 0.8
     trees: int = 4
-    checks: int = 32
+    checks: int = 64
     threads: int = 2
 
 
@@ -74,12 +74,14 @@ class MergeConfig:
     1 / (err^2 + 1) to that hypothesis' score and goes to the supported hypothesis of highest score.
     Hypotheses left with fewer than ``min_points`` matches or a score under ``min_score`` are dropped, and
     (pose filtering) so is one with more than ``max_inside`` of its matches inside the silhouette of a
-    stronger hypothesis of the same model (1.0 turns this off).
+    stronger hypothesis of the same model (1.0 turns this off), or whose matches' convex hull covers less
+    than ``min_coverage`` of its projected bounding box (a tiny patch standing for a large object).
     """
     max_error_sq: float = 4096.0
     min_points: int = 5
     min_score: float = 2.0
     max_inside: float = 1.0
+    min_coverage: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -92,7 +94,8 @@ class DetectorConfig:
     merge: MergeConfig = field(default_factory=MergeConfig)
     fine: RansacConfig = field(default_factory=lambda: RansacConfig(
         iterations=100, lm_iterations=500, max_objects=1, min_inliers=9, max_error_sq=5.0))
-    filter: MergeConfig = field(default_factory=lambda: MergeConfig(min_points=7, min_score=3.0, max_inside=0.5))
+    filter: MergeConfig = field(default_factory=lambda: MergeConfig(
+        min_points=7, min_score=3.0, max_inside=0.5, min_coverage=0.02))
     seed: int = 0
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> "DetectorConfig":

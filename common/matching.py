@@ -24,6 +24,7 @@ from .features import Features
 from .models import ModelDatabase, normalized_descriptors
 
 _FLANN_KDTREE = 1
+_TREE_SEED = 20100503  # any constant: trees depend on the database alone
 
 
 @dataclass
@@ -44,18 +45,25 @@ class Matches:
 
 
 class MatchIndex:
-    """Search structures over one database, built once (a kd-tree build costs ~85 ms at 20k features)."""
+    """Search structures over one database, built once (a kd-tree build costs ~85 ms at 20k features).
+
+    FLANN's randomised kd-trees draw from OpenCV's RNG: it is seeded before each build so that every
+    process builds the same trees for the same database and finds the same neighbours.
+    """
 
     def __init__(self, db: ModelDatabase, config: MatchingConfig):
         self.db = db
         self.config = config
         self._pool = ThreadPoolExecutor(max(1, config.threads)) if config.threads > 1 else None
-        params = dict(algorithm=_FLANN_KDTREE, trees=config.trees)
         if config.mode in ("moped", "simple") and len(db.descriptors):
-            self._tree = cv2.flann_Index(db.descriptors, params)
+            self._tree = self._build(db.descriptors)
         elif config.mode == "posesec":
-            self._trees = [cv2.flann_Index(db.descriptors[a:b], params) if b - a >= 2 else None
+            self._trees = [self._build(db.descriptors[a:b]) if b - a >= 2 else None
                            for a, b in zip(db.offsets[:-1], db.offsets[1:])]
+
+    def _build(self, descriptors: np.ndarray):
+        cv2.setRNGSeed(_TREE_SEED)
+        return cv2.flann_Index(descriptors, dict(algorithm=_FLANN_KDTREE, trees=self.config.trees))
 
     def _parallel(self, fn, queries: np.ndarray):
         """Run ``fn`` over slices of the queries on the thread pool (FLANN releases the GIL)."""

@@ -63,12 +63,28 @@ def merge_clusters(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray
             for i, h in enumerate(merged)]
 
 
-def inside_silhouette(K: np.ndarray, h: Hypothesis, corners: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Which image points ``uv`` lie inside the convex hull of the hypothesis' projected bounding box."""
+def silhouette(K: np.ndarray, h: Hypothesis, corners: np.ndarray) -> np.ndarray | None:
+    """The convex hull (H, 2) of the hypothesis' projected bounding box; None if it reaches behind the camera."""
     proj, z = project_points(K, h.rvec, h.tvec, corners)
     if np.any(z <= 0):
+        return None
+    return cv2.convexHull(proj.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+
+
+def coverage(K: np.ndarray, h: Hypothesis, corners: np.ndarray, uv: np.ndarray) -> float:
+    """Area of the convex hull of the support points ``uv`` over the area of the hypothesis' silhouette."""
+    hull = silhouette(K, h, corners)
+    if hull is None or len(uv) < 3:
+        return 0.0
+    support = cv2.contourArea(cv2.convexHull(uv.astype(np.float32)))
+    return float(support / max(cv2.contourArea(hull.astype(np.float32)), 1e-9))
+
+
+def inside_silhouette(K: np.ndarray, h: Hypothesis, corners: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Which image points ``uv`` lie inside the hypothesis' silhouette."""
+    hull = silhouette(K, h, corners)
+    if hull is None:
         return np.zeros(len(uv), bool)
-    hull = cv2.convexHull(proj.astype(np.float32)).reshape(-1, 2).astype(np.float64)
     edges = np.roll(hull, -1, axis=0) - hull
     rel = uv[:, None, :] - hull[None, :, :]
     cross = edges[None, :, 0] * rel[:, :, 1] - edges[None, :, 1] * rel[:, :, 0]
@@ -91,9 +107,14 @@ def drop_explained(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray
 
 def filter_poses(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,
                  config: MergeConfig, corners: list[np.ndarray] | None = None) -> list[Hypothesis]:
-    """Step 7: the final objects, after duplicate hypotheses of one instance are merged away and weaker
-    hypotheses inside a stronger one's silhouette (given the models' bounding-box ``corners``) dropped."""
+    """Step 7: the final objects, after duplicate hypotheses of one instance are merged away; given the
+    models' bounding-box ``corners``, hypotheses whose support covers too little of their silhouette, or lies
+    inside a stronger one's silhouette, are dropped too."""
     final = assign_matches(matches, hypotheses, K, config)
-    if corners is None or config.max_inside >= 1.0:
+    if corners is None:
+        return final
+    final = [h for h in final
+             if coverage(K, h, corners[h.model], matches.xy[h.support].astype(np.float64)) >= config.min_coverage]
+    if config.max_inside >= 1.0:
         return final
     return drop_explained(matches, final, K, corners, config.max_inside)

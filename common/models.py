@@ -55,11 +55,16 @@ class Model:
 
 
 def descriptors_to_uint8(desc: np.ndarray) -> np.ndarray:
-    """Float SIFT descriptors (any positive scale) to OpenCV's uint8 storage: unit norm x 512, saturated."""
+    """The XML format's unit-norm float descriptors to OpenCV's uint8 storage (x 512, saturated).
+
+    Rows with components above 1 (another scale) are L2-normalised first.
+    """
     desc = np.asarray(desc, dtype=np.float32)
-    norms = np.linalg.norm(desc, axis=1, keepdims=True)
-    norms[norms == 0] = 1.0
-    return np.clip(np.rint(desc / norms * DESCRIPTOR_SCALE), 0, 255).astype(np.uint8)
+    big = desc.max(axis=1) > 1.0
+    if big.any():
+        desc = desc.copy()
+        desc[big] /= np.linalg.norm(desc[big], axis=1, keepdims=True)
+    return np.clip(np.rint(desc * DESCRIPTOR_SCALE), 0, 255).astype(np.uint8)
 
 
 def normalized_descriptors(desc: np.ndarray) -> np.ndarray:
@@ -105,10 +110,10 @@ def read_xml_model(path: str | Path) -> Model:
 
 
 def write_xml_model(model: Model, path: str | Path) -> None:
-    """Write the original MOPED XML format (descriptors as unit-norm floats)."""
+    """Write the original MOPED XML format (descriptors as floats, uint8 / 512: reading them back is exact)."""
     root = ET.Element("Model", name=model.name, version="moped-flow")
     pts = ET.SubElement(root, "Points")
-    for xyz, desc in zip(model.points, normalized_descriptors(model.descriptors)):
+    for xyz, desc in zip(model.points, model.descriptors.astype(np.float64) / DESCRIPTOR_SCALE):
         ET.SubElement(pts, "Point", p3d=" ".join(f"{v:.6f}" for v in xyz), nviews="0", avg_err="0",
                       color="0 0 0", desc_type="SIFT", desc=" ".join(f"{v:.6f}" for v in desc))
     ET.ElementTree(root).write(path, encoding="unicode")

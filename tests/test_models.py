@@ -1,0 +1,121 @@
+"""Model database: the original XML format, the native format, malformed files, the model CLI."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from common.models import (Model, ModelDatabase, ModelError, load_database, read_model, read_xml_model,
+                           write_native_model, write_xml_model)
+from common.synthetic import card_texture
+from common.builders import build_planar_model
+from real_data import MODELS, needs_real_data
+
+README_COUNTS = {"coke_can": 1231, "juicebox_front": 269, "dasani": 1303, "teakettle": 2724, "frozen_rice": 2615,
+                 "milk_chocolate": 1577, "fuze_bottle": 625, "notebook": 1540, "juice_bottle": 984,
+                 "poptarts": 2183, "juicebox": 685, "ricepilaf": 1672, "tomatosoup": 1262, "rice_tuscan": 1561}
+
+
+def small_model(name="card", n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    return Model(name, rng.uniform(-0.1, 0.1, (n, 3)), rng.integers(0, 120, (n, 128)))
+
+
+@needs_real_data
+def test_xml_models_load_with_their_names_and_feature_counts():
+    db, errors = load_database(MODELS)
+    assert errors == []
+    assert {m.name: len(m.points) for m in db.models} == README_COUNTS
+    assert len(db.descriptors) == sum(README_COUNTS.values())
+    coke = db.models[db.index("coke_can")]
+    assert coke.descriptors.dtype == np.uint8 and coke.points.dtype == np.float32
+    # The first point of coke.moped.xml, as written in the file.
+    np.testing.assert_allclose(coke.points[0], [0.027362, 0.018599, 0.034803], atol=1e-6)
+    assert np.all(coke.bbox[0] <= coke.points.min(0)) and np.all(coke.bbox[1] >= coke.points.max(0))
+
+
+@needs_real_data
+def test_import_then_native_load_gives_the_same_arrays(tmp_path):
+    xml = read_xml_model(MODELS / "juicebox_front.moped.xml")
+    path = write_native_model(xml, tmp_path)
+    native = read_model(path)
+    assert native.name == "juicebox_front"
+    np.testing.assert_array_equal(native.points, xml.points)
+    np.testing.assert_array_equal(native.descriptors, xml.descriptors)
+    np.testing.assert_array_equal(native.bbox, xml.bbox)
+
+
+def test_xml_export_import_round_trip(tmp_path):
+    model = small_model()
+    write_xml_model(model, tmp_path / "card.moped.xml")
+    back = read_model(tmp_path / "card.moped.xml")
+    np.testing.assert_allclose(back.points, model.points, atol=1e-6)
+    np.testing.assert_array_equal(back.descriptors, model.descriptors)
+
+
+BAD_FILES = {
+    "truncated.moped.xml": (b'<Model name="t"><Points><Point p3d="0 0 0" desc="1', "not well-formed XML"),
+    "shortdesc.moped.xml": (b'<Model name="s"><Points><Point p3d="0 0 0" desc="1 2 3"/></Points></Model>',
+                            "needs 3 p3d and 128 desc"),
+    "noname.moped.xml": (b'<Model><Points/></Model>', "root element must be <Model name"),
+    "bomb.moped.xml": (b'<!DOCTYPE m [<!ENTITY a "aaaa">]><Model name="b">&a;</Model>', "DTD or entity"),
+    "garbage.moped.npz": (b"\x00\x01not a zip at all", "not a native model"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_FILES))
+def test_malformed_model_file_gets_one_line_error_and_others_still_load(tmp_path, name):
+    data, fault = BAD_FILES[name]
+    (tmp_path / name).write_bytes(data)
+    write_native_model(small_model("good"), tmp_path)
+    db, errors = load_database(tmp_path)
+    assert db.names == ["good"]
+    assert len(errors) == 1 and "\n" not in errors[0]
+    assert name in errors[0] and fault in errors[0]
+
+
+def test_native_file_with_wrong_descriptor_dtype_is_rejected(tmp_path):
+    path = tmp_path / "bad.moped.npz"
+    np.savez(path, format_version=np.int32(1), name=np.array("bad"), points=np.zeros((3, 3), np.float32),
+             descriptors=np.zeros((3, 128), np.float32), bbox=np.zeros((2, 3), np.float32))
+    with pytest.raises(ModelError, match="bad.moped.npz.*uint8"):
+        read_model(path)
+
+
+def test_database_rows_map_back_to_models():
+    db = ModelDatabase([small_model("a", 10), small_model("b", 20, seed=1)])
+    assert list(db.offsets) == [0, 10, 30]
+    assert list(np.bincount(db.model_of_row)) == [10, 20]
+    np.testing.assert_allclose(np.linalg.norm(db.descriptors, axis=1), 1.0, atol=1e-5)
+
+
+def test_planar_builder_frame_and_size():
+    texture = card_texture(3, 400, 300)
+    model = build_planar_model(texture, 0.2, "card3")
+    np.testing.assert_allclose(model.bbox, [[-0.1, -0.075, 0], [0.1, 0.075, 0]], atol=1e-6)
+    assert np.all(model.points[:, 2] == 0)
+    assert np.all(np.abs(model.points[:, 0]) <= 0.1) and np.all(np.abs(model.points[:, 1]) <= 0.075)
+    assert len(model.points) > 100
+
+
+def run_moped(*args):
+    return subprocess.run([sys.executable, "-m", "launcher.cli", *args], capture_output=True, text=True)
+
+
+def test_model_cli_build_import_list(tmp_path):
+    import cv2
+    cv2.imwrite(str(tmp_path / "face.png"), card_texture(5, 400, 300))
+    out = run_moped("model", "build", "planar", "--image", str(tmp_path / "face.png"), "--width", "0.16",
+                    "--name", "box_face", "--out", str(tmp_path / "db"))
+    assert out.returncode == 0, out.stderr
+    write_xml_model(small_model("xmlcard"), tmp_path / "x.moped.xml")
+    (tmp_path / "broken.moped.xml").write_text("<Model")
+    out = run_moped("model", "import", str(tmp_path / "x.moped.xml"), str(tmp_path / "broken.moped.xml"),
+                    "--out", str(tmp_path / "db"))
+    assert out.returncode == 1
+    assert out.stderr.count("\n") == 1 and "broken.moped.xml" in out.stderr
+    listing = run_moped("model", "list", str(tmp_path / "db"))
+    assert listing.returncode == 0, listing.stderr
+    rows = {line.split()[0]: line.split()[1:] for line in listing.stdout.splitlines()[1:-1]}
+    assert rows["xmlcard"] == ["50", str(small_model("xmlcard").nbytes)]
+    assert int(rows["box_face"][0]) == len(read_model(tmp_path / "db" / "box_face.moped.npz").points)
