@@ -86,17 +86,19 @@ class MergeConfig:
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    """All parameters of the seven steps, plus the RANSAC seed."""
+    """All parameters of the seven steps, the RANSAC seed, and the threads the in-process pipeline
+    spreads clusters over (the zenoh graph spreads them over worker processes instead)."""
     extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     coarse: RansacConfig = field(default_factory=RansacConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
     fine: RansacConfig = field(default_factory=lambda: RansacConfig(
-        iterations=100, lm_iterations=500, max_objects=1, min_inliers=9, max_error_sq=5.0))
+        iterations=100, lm_iterations=500, max_objects=1, min_inliers=8, max_error_sq=5.0))
     filter: MergeConfig = field(default_factory=lambda: MergeConfig(
         min_points=7, min_score=3.0, max_inside=0.5, min_coverage=0.02))
     seed: int = 0
+    threads: int = 2
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> "DetectorConfig":
         """A copy with ``{section: {key: value}}`` or ``{"section.key": value}`` applied."""
@@ -112,9 +114,9 @@ class DetectorConfig:
                 top[key] = value
         changes: dict[str, Any] = {}
         for name, value in top.items():
-            if name != "seed":
+            if name not in ("seed", "threads"):
                 raise ConfigError(f"unknown configuration key '{name}'")
-            changes["seed"] = _coerce(int, value, name)
+            changes[name] = _coerce(int, value, name)
         for section, values in nested.items():
             current = getattr(self, section, None)
             if not dataclasses.is_dataclass(current):

@@ -6,6 +6,7 @@ reference composition and what ``moped detect`` runs.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,6 +74,7 @@ class Detector:
         self.config = config
         self.index = MatchIndex(db, config.matching)
         self.corners = [m.bbox_corners() for m in db.models]
+        self.pool = ThreadPoolExecutor(config.threads) if config.threads > 1 else None
 
     def detect(self, image: np.ndarray) -> DetectionResult:
         """Run the seven steps on one decoded image (grayscale or BGR)."""
@@ -92,11 +94,11 @@ class Detector:
         lap("match")
         clusters = cluster_matches(matches, cfg.clustering)
         lap("cluster")
-        coarse = estimate_poses(clusters, K, cfg.coarse, cfg.seed, pass_index=0)
+        coarse = estimate_poses(clusters, K, cfg.coarse, cfg.seed, pass_index=0, pool=self.pool)
         lap("coarse")
         merged = merge_clusters(matches, coarse, K, cfg.merge)
         lap("merge")
-        fine = estimate_poses(merged, K, cfg.fine, cfg.seed, pass_index=1)
+        fine = estimate_poses(merged, K, cfg.fine, cfg.seed, pass_index=1, pool=self.pool)
         lap("fine")
         final = filter_poses(matches, fine, K, cfg.filter, self.corners)
         objects = to_detections(self.db, matches, final, K, cfg.fine.max_error_sq)

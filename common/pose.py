@@ -7,6 +7,7 @@ hypothesis is refined by LM (``cv2.solvePnPRefineLM``) on its consistent points.
 """
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from dataclasses import dataclass
 
 import cv2
@@ -87,6 +88,14 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
 
 
 def estimate_poses(clusters: list[Cluster], K: np.ndarray, config: RansacConfig, seed: int = 0,
-                   pass_index: int = 0) -> list[Hypothesis]:
-    """``estimate_cluster_poses`` over every cluster, in cluster order."""
-    return [h for c in clusters for h in estimate_cluster_poses(c, K, config, seed, pass_index)]
+                   pass_index: int = 0, pool: Executor | None = None) -> list[Hypothesis]:
+    """``estimate_cluster_poses`` over every cluster, results in cluster order.
+
+    With a thread ``pool`` the clusters are submitted largest first (OpenCV releases the GIL), which is
+    the greedy longest-first balance; seeding per cluster keeps the result independent of the threads.
+    """
+    if pool is None:
+        return [h for c in clusters for h in estimate_cluster_poses(c, K, config, seed, pass_index)]
+    order = sorted(range(len(clusters)), key=lambda i: -clusters[i].size)
+    futures = {i: pool.submit(estimate_cluster_poses, clusters[i], K, config, seed, pass_index) for i in order}
+    return [h for i in range(len(clusters)) for h in futures[i].result()]

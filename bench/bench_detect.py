@@ -1,0 +1,148 @@
+"""Benchmark of the in-process pipeline on the real MOPED frames, everything measured in one run.
+
+    python -m bench.bench_detect [--repeats N]
+
+Reports SIFT extraction alone against the full detect, the median of each step, and matching time and
+detections for the four matching modes on the same features. Writes bench/results/detect.md and
+bench/results/detect.png.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+
+from common.camera import load_camera
+from common.config import DetectorConfig, MATCHER_MODES
+from common.features import extract_features, read_image, to_gray
+from common.matching import MatchIndex, match_features
+from common.models import load_database
+from common.pipeline import STEPS, Detector
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT.parent / "shared" / "moped-example"
+RESULTS = ROOT / "bench" / "results"
+ORIGINAL_2_THREADS_S = 2.2  # the original C++ library on this kind of machine (data README)
+
+
+def progress(text: str) -> None:
+    print(f"[bench] {text}", file=sys.stderr, flush=True)
+
+
+def median(values) -> float:
+    return statistics.median(values) if values else float("nan")
+
+
+def run(repeats: int) -> str:
+    db, errors = load_database(EXAMPLE / "models")
+    camera = load_camera(EXAMPLE / "camera.yaml")
+    images = {p.name: to_gray(read_image(str(p))) for p in sorted((EXAMPLE / "images").glob("*.jpg"))}
+    config = DetectorConfig()
+    detector = Detector(db, camera, config)
+    detector.detect(next(iter(images.values())))  # warm-up (SIFT and FLANN first-call costs)
+
+    sift, full, steps = [], [], collections.defaultdict(list)
+    found = {}
+    for r in range(repeats):
+        for name, gray in images.items():
+            progress(f"round {r + 1}/{repeats} {name}")
+            t0 = time.perf_counter()
+            extract_features(gray, config.extraction, camera)
+            sift.append((time.perf_counter() - t0) * 1000)
+            t0 = time.perf_counter()
+            result = detector.detect(gray)
+            full.append((time.perf_counter() - t0) * 1000)
+            for step, ms in result.timings_ms.items():
+                steps[step].append(ms)
+            found[name] = sorted(o.model for o in result.objects)
+
+    modes = {}
+    features = {name: extract_features(gray, config.extraction, camera) for name, gray in images.items()}
+    for mode in MATCHER_MODES:
+        cfg = config.with_overrides({"matching.mode": mode})
+        progress(f"matching mode {mode}")
+        index = MatchIndex(db, cfg.matching)
+        mode_detector = Detector(db, camera, cfg)
+        times, counts, same = [], [], 0
+        for name, f in features.items():
+            for _ in range(max(1, repeats if mode != "brute" else 1)):
+                t0 = time.perf_counter()
+                m = match_features(f, index)
+                times.append((time.perf_counter() - t0) * 1000)
+            counts.append(len(m))
+            objects = sorted(o.model for o in mode_detector.detect(images[name]).objects)
+            same += objects == found[name]
+        modes[mode] = (median(times), statistics.mean(counts), same)
+
+    sift_ms, full_ms = median(sift), median(full)
+    lines = [
+        "# In-process detect on the real MOPED frames",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, OpenCV {cv2.__version__}, "
+        f"OpenCV threads {cv2.getNumThreads()}; {len(images)} frames x {repeats} rounds; "
+        f"database {len(db.models)} models, {len(db.descriptors)} features.",
+        "",
+        "| measure | median ms |",
+        "|---|---|",
+        f"| SIFT extraction alone | {sift_ms:.1f} |",
+        f"| full detect (7 steps) | {full_ms:.1f} |",
+        *[f"| step: {s} | {median(steps[s]):.1f} |" for s in STEPS],
+        "",
+        f"Full detect / SIFT alone: **{full_ms / sift_ms:.2f}x** (target <= 1.5x). "
+        f"Original C++ MOPED, 2 threads, same machine kind: {ORIGINAL_2_THREADS_S * 1000:.0f} ms per frame: "
+        f"this is **{ORIGINAL_2_THREADS_S * 1000 / full_ms:.1f}x** faster (target >= 8x).",
+        "",
+        "| matching mode | median match ms | matches per frame | frames with the same detections as moped |",
+        "|---|---|---|---|",
+        *[f"| {mode} | {ms:.1f} | {n:.0f} | {same}/{len(images)} |" for mode, (ms, n, same) in modes.items()],
+        "",
+    ]
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "detect.md").write_text("\n".join(lines))
+    plot(steps, sift_ms, modes)
+    return "\n".join(lines)
+
+
+def plot(steps, sift_ms, modes) -> None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        progress("matplotlib not installed: no plot (pip install -e '.[bench]')")
+        return
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    names = list(STEPS)
+    a.bar(names, [median(steps[s]) for s in names], color="tab:blue")
+    a.axhline(sift_ms * 0.5, color="tab:red", ls="--", label="half of SIFT alone")
+    a.set_ylabel("median ms")
+    a.set_title("detect: time per step")
+    a.legend()
+    b.bar(list(modes), [v[0] for v in modes.values()], color="tab:green")
+    b.set_yscale("log")
+    b.set_ylabel("median match ms (log)")
+    b.set_title("matching modes, 14 models")
+    fig.tight_layout()
+    fig.savefig(RESULTS / "detect.png", dpi=100)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    if not (EXAMPLE / "models").is_dir():
+        print(f"bench: the real MOPED data is not at {EXAMPLE}; nothing to measure", file=sys.stderr)
+        return 1
+    print(run(args.repeats))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
