@@ -32,7 +32,7 @@ def mean_shift(points: np.ndarray, radius: float, merge_radius: float, max_itera
                tol: float = 0.5) -> np.ndarray:
     """Flat-kernel mean shift; returns a cluster label (0..C-1) for every point.
 
-    Seeds (one per occupied cell of a grid of ``merge_radius`` cells, at the mean of its points) climb to
+    Seeds (one per occupied cell of a grid of ``radius / 4`` cells, at the mean of its points) climb to
     modes of the point density within ``radius``; modes closer than ``merge_radius`` are merged, the
     densest first, and every point takes the label of the mode nearest to it.
 
@@ -42,7 +42,7 @@ def mean_shift(points: np.ndarray, radius: float, merge_radius: float, max_itera
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) == 0:
         return np.zeros(0, np.int64)
-    cells, inverse = np.unique(np.floor(pts / merge_radius).astype(np.int64), axis=0, return_inverse=True)
+    cells, inverse = np.unique(np.floor(pts / (radius / 4.0)).astype(np.int64), axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
     counts = np.bincount(inverse, minlength=len(cells)).astype(np.float64)
     modes = np.stack([np.bincount(inverse, pts[:, d], len(cells)) for d in range(2)], axis=1) / counts[:, None]
