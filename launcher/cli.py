@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -11,6 +13,11 @@ from common.config import ConfigError, DetectorConfig, MATCHER_MODES, parse_set_
 from common.features import ImageError, read_image
 from common.models import ModelError, load_database, read_model, write_native_model
 from common.pipeline import Detection, DetectionResult, Detector
+
+
+# Modules that add their own subcommands: add_commands(subparsers) for top-level commands,
+# add_model_commands(model_subparsers, build_subparsers) for `moped model ...` and `moped model build ...`.
+COMMAND_MODULES = ("launcher.graph", "launcher.recording", "launcher.model_tools", "bench.cli")
 
 
 def fail(message: str) -> "NoReturn":  # noqa: F821
@@ -168,12 +175,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_model_build_planar)
 
-    try:
-        from launcher import graph
-    except ImportError:
-        graph = None
-    if graph is not None:
-        graph.add_commands(sub)
+    for name in COMMAND_MODULES:
+        if importlib.util.find_spec(name) is None:
+            continue
+        module = importlib.import_module(name)
+        if hasattr(module, "add_commands"):
+            module.add_commands(sub)
+        if hasattr(module, "add_model_commands"):
+            module.add_model_commands(model, build)
     return parser
 
 
