@@ -220,3 +220,16 @@ def test_config_overrides_and_rejections():
         DetectorConfig().with_overrides({"matching.kk": 3})
     with pytest.raises(ConfigError, match="unknown matcher mode 'fast'"):
         DetectorConfig().with_overrides({"matching.mode": "fast"})
+
+
+def test_thread_count_does_not_change_the_poses(cards):
+    textures, db = cards
+    image = render_scene(CAMERA.K, (640, 480), [
+        CardPlacement(textures[0], 0.2, np.array([0.2, 0.1, 0.0]), np.array([-0.12, 0.0, 0.6])),
+        CardPlacement(textures[2], 0.2, np.array([-0.1, 0.3, 0.1]), np.array([0.12, 0.02, 0.65]))], seed=5)
+    runs = [Detector(db, CAMERA, DetectorConfig(threads=n).with_overrides({"matching.threads": n})).detect(image)
+            for n in (1, 2)]
+    assert [o.model for o in runs[0].objects] == [o.model for o in runs[1].objects] == ["card0", "card2"]
+    for a, b in zip(runs[0].objects, runs[1].objects):
+        np.testing.assert_array_equal(a.tvec, b.tvec)
+        np.testing.assert_array_equal(a.rvec, b.rvec)
