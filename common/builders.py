@@ -1,10 +1,12 @@
-"""Model builders: object models made from images of their faces (planar cards so far)."""
+"""Model builders: object models made from images of their faces: planar cards, boxes, cylinders (cans)."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from .config import ExtractionConfig
 from .features import extract_features, to_gray
+from .geometry import rvec_to_matrix
 from .models import Model
 
 
@@ -28,3 +30,116 @@ def build_planar_model(image: np.ndarray, width: float, name: str,
     xyz[:, 1] = (features.xy[:, 1] + 0.5 - h / 2.0) * scale
     half = np.array([width / 2.0, h * scale / 2.0, 0.0], np.float32)
     return Model(name, xyz, features.descriptors, np.stack([-half, half]))
+
+
+BOX_FACE_NAMES = ("FRONT", "BACK", "LEFT", "RIGHT", "TOP", "BOTTOM")
+
+
+def box_faces(size: tuple) -> dict[str, tuple]:
+    """The box net: each face's (centre, right, down, (width, height) metres) in the box frame.
+
+    Origin at the box centre, x along W, y along H (down), z along D; FRONT is the z = -D/2 face. A face
+    image is seen from outside: its columns run along ``right`` and its rows along ``down``.
+    """
+    w, h, d = (float(v) for v in size)
+    x, y, z = np.eye(3)
+    return {"FRONT": (-z * d / 2, x, y, (w, h)), "BACK": (z * d / 2, -x, y, (w, h)),
+            "LEFT": (-x * w / 2, -z, y, (d, h)), "RIGHT": (x * w / 2, z, y, (d, h)),
+            "TOP": (-y * h / 2, x, -z, (w, d)), "BOTTOM": (y * h / 2, x, z, (w, d))}
+
+
+def face_points(xy: np.ndarray, shape: tuple, centre: np.ndarray, right: np.ndarray, down: np.ndarray,
+                extent: tuple) -> np.ndarray:
+    """3D points (N, 3) of face-image pixels ``xy`` (OpenCV: pixel centres at integers); the image spans the face."""
+    h, w = shape[:2]
+    a = ((xy[:, 0:1] + 0.5) / w - 0.5) * extent[0]
+    b = ((xy[:, 1:2] + 0.5) / h - 0.5) * extent[1]
+    return (centre[None, :] + a * right[None, :] + b * down[None, :]).astype(np.float32)
+
+
+def to_face_aspect(image: np.ndarray, extent: tuple) -> np.ndarray:
+    """The face image resampled to the face's true aspect (same pixels per metre on both axes), keeping its width."""
+    h, w = image.shape[:2]
+    rows = max(1, int(round(w * extent[1] / extent[0])))
+    return image if abs(rows - h) <= 1 else cv2.resize(image, (w, rows), interpolation=cv2.INTER_AREA)
+
+
+def build_box_model(faces: dict, size: tuple, name: str, config: ExtractionConfig = ExtractionConfig()) -> Model:
+    """A box of ``size`` (W, H, D) metres from images of its faces (``{"FRONT": image, ...}``; None: no image).
+
+    Each image spans its whole face, seen from outside, laid out as ``box_faces`` says.
+    """
+    if len(size) != 3 or min(size) <= 0:
+        raise ValueError(f"box model {name}: size must be three positive lengths W,H,D, got {size}")
+    unknown = set(faces) - set(BOX_FACE_NAMES)
+    if unknown:
+        raise ValueError(f"box model {name}: unknown faces {', '.join(sorted(unknown))}")
+    points, descriptors = [], []
+    for face, (centre, right, down, extent) in box_faces(size).items():
+        if faces.get(face) is None:
+            continue
+        gray = to_face_aspect(to_gray(faces[face]), extent)
+        features = extract_features(gray, config)
+        points.append(face_points(features.xy, gray.shape, centre, right, down, extent))
+        descriptors.append(features.descriptors)
+    if not points or sum(len(p) for p in points) < 10:
+        raise ValueError(f"box model {name}: the face images have fewer than 10 SIFT features")
+    half = np.asarray(size, np.float32) / 2
+    return Model(name, np.concatenate(points), np.concatenate(descriptors), np.stack([-half, half]))
+
+
+def label_point(u: np.ndarray, v: np.ndarray, label_shape: tuple, radius: float, height: float) -> np.ndarray:
+    """3D points (N, 3) of label pixels (u, v) on a can: column u at angle a = 2 pi (u + 0.5) / Wl - pi,
+    point (R sin a, y, -R cos a), row 0 at the top (y = -H/2)."""
+    hl, wl = label_shape[:2]
+    a = 2 * np.pi * (np.asarray(u, np.float64) + 0.5) / wl - np.pi
+    y = ((np.asarray(v, np.float64) + 0.5) / hl - 0.5) * height
+    return np.stack([radius * np.sin(a), y, -radius * np.cos(a)], axis=1).astype(np.float32)
+
+
+def label_views(label: np.ndarray, radius: float, height: float, views: int):
+    """Renders of the can's label from ``views`` directions around it, at the label's own resolution.
+
+    Yields (image, K, rvec, tvec, angle) per view; view k looks at angle -pi + 2 pi (k + 0.5) / views.
+    """
+    from .render import Cylinder, Placement, look_at, render_objects  # render draws in this module's frames
+    hl, wl = label.shape[:2]
+    f = 1000.0
+    dist = f * 2 * np.pi * radius / wl  # so one label pixel is about one image pixel at the front
+    size = (int(2.4 * radius * f / dist) + 40, int(1.15 * height * f / dist) + 40)
+    K = np.array([[f, 0, size[0] / 2 - 0.5], [0, f, size[1] / 2 - 0.5], [0, 0, 1]])
+    backdrop = np.zeros((size[1], size[0], 3), np.uint8)
+    can = Cylinder(label, radius, height)
+    for k in range(views):
+        angle = -np.pi + 2 * np.pi * (k + 0.5) / views
+        normal = np.array([np.sin(angle), 0.0, -np.cos(angle)])
+        rvec, tvec = look_at(normal * (radius + dist), np.zeros(3))
+        yield render_objects(K, backdrop, [Placement(can, rvec, tvec)], noise=0.0), K, rvec, tvec, angle
+
+
+def build_cylinder_model(label: np.ndarray, radius: float, height: float, name: str, views: int = 10,
+                         config: ExtractionConfig = ExtractionConfig()) -> Model:
+    """A can of ``radius`` and ``height`` metres whose side is ``label`` (its width spans the circumference).
+
+    Model frame: origin at the centre, y along the axis (y = -H/2 the top, the label's first row), the
+    label's centre facing -z; see ``label_point``. SIFT runs on ``views`` renders of the can around its
+    axis; each keeps the features of its own angular sector (2 pi / views wide), so each spot of the label
+    gives one point, described as seen nearly head-on.
+    """
+    if radius <= 0 or height <= 0:
+        raise ValueError(f"cylinder model {name}: radius and height must be positive, got {radius}, {height}")
+    from .render import ray_cylinder
+    points, descriptors = [], []
+    for image, K, rvec, tvec, angle in label_views(label, radius, height, views):
+        features = extract_features(to_gray(image), config)
+        R, t = rvec_to_matrix(rvec), np.asarray(tvec)
+        rays = np.column_stack([(features.xy - K[[0, 1], [2, 2]]) / K[[0, 1], [0, 1]], np.ones(len(features))])
+        hits, code = ray_cylinder(-R.T @ t, rays @ R, radius, height)
+        offset = np.angle(np.exp(1j * (np.arctan2(hits[:, 0], -hits[:, 2]) - angle)))
+        keep = (code == 1) & (np.abs(offset) < np.pi / views)
+        points.append(hits[keep].astype(np.float32))
+        descriptors.append(features.descriptors[keep])
+    if sum(len(p) for p in points) < 10:
+        raise ValueError(f"cylinder model {name}: the label has fewer than 10 SIFT features")
+    half = np.array([radius, height / 2, radius], np.float32)
+    return Model(name, np.concatenate(points), np.concatenate(descriptors), np.stack([-half, half]))

@@ -1,0 +1,239 @@
+"""Rendering of textured 3D objects (boxes, cylinders) into camera images with known poses.
+
+Test inputs for the model builders and their documentation's walkthrough: a ``Box`` is drawn as one
+homography warp per visible face (back faces culled; a convex box's visible faces never overlap), a
+``Cylinder`` by inverse mapping, casting each pixel's ray onto the side and the caps. Objects are drawn far
+to near (painter's order) over a backdrop. Both use the builders' model frames (``common.builders``), so
+a model built from the same textures is in the frame the poses are given in.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .builders import box_faces
+from .geometry import rvec_to_matrix
+
+
+@dataclass
+class Box:
+    """A box of ``size`` (W, H, D) metres with face images by name (FRONT ... BOTTOM; None: plain grey)."""
+    faces: dict
+    size: tuple
+
+
+@dataclass
+class Cylinder:
+    """A can: ``label`` wraps the side (its width spans the circumference), plain caps of ``cap`` BGR."""
+    label: np.ndarray
+    radius: float
+    height: float
+    cap: tuple = (170, 170, 170)
+
+
+@dataclass
+class Placement:
+    """One object in a scene and its pose (model frame to camera frame)."""
+    shape: Box | Cylinder
+    rvec: np.ndarray
+    tvec: np.ndarray
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, -1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The pose (rvec, tvec) of a camera at ``eye`` looking at ``target`` with image-up towards ``up``."""
+    eye, target = np.asarray(eye, np.float64), np.asarray(target, np.float64)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(-np.asarray(up, np.float64), z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])  # rows: camera axes in world coordinates
+    return cv2.Rodrigues(R)[0].reshape(3), -R @ eye
+
+
+def face_homography(K: np.ndarray, R: np.ndarray, t: np.ndarray, centre: np.ndarray, right: np.ndarray,
+                    down: np.ndarray, extent: tuple, shape: tuple) -> np.ndarray:
+    """Homography from a face image's pixels (centres at integers) to camera pixels."""
+    h, w = shape[:2]
+    ew, eh = extent
+    A = np.array([[ew / w, 0, (0.5 / w - 0.5) * ew], [0, eh / h, (0.5 / h - 0.5) * eh], [0, 0, 1.0]])
+    P = np.column_stack([R @ right, R @ down, R @ centre + t])
+    return K @ P @ A
+
+
+def render_box(K: np.ndarray, size: tuple[int, int], placement: Placement) -> tuple[np.ndarray, np.ndarray]:
+    """The box's colour layer and coverage (0..1) in an image of ``size`` (width, height)."""
+    R, t = rvec_to_matrix(placement.rvec), np.asarray(placement.tvec, np.float64)
+    colour = np.zeros((size[1], size[0], 3), np.float32)
+    alpha = np.zeros((size[1], size[0]), np.float32)
+    for name, (centre, right, down, extent) in box_faces(placement.shape.size).items():
+        normal = np.cross(down, right)
+        if np.dot(R @ normal, R @ centre + t) >= 0:  # back face
+            continue
+        texture = placement.shape.faces.get(name)
+        if texture is None:
+            texture = np.full((8, 8, 3), 128, np.uint8)
+        H = face_homography(K, R, t, centre, right, down, extent, texture.shape)
+        warped = cv2.warpPerspective(texture, H, size, flags=cv2.INTER_LINEAR).astype(np.float32)
+        mask = cv2.warpPerspective(np.ones(texture.shape[:2], np.float32), H, size, flags=cv2.INTER_LINEAR)
+        colour += warped * mask[..., None]
+        alpha += mask
+    return colour / np.maximum(alpha, 1e-6)[..., None], np.clip(alpha, 0, 1)
+
+
+def ray_cylinder(origin: np.ndarray, dirs: np.ndarray, radius: float, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest hit of rays (origin (3,), dirs (N, 3), model frame) on a closed cylinder about y.
+
+    Returns the hit points (N, 3) and a code per ray: 0 miss, 1 side, 2 cap.
+    """
+    ox, oy, oz = origin
+    dx, dy, dz = dirs[:, 0], dirs[:, 1], dirs[:, 2]
+    a = dx * dx + dz * dz
+    b = 2 * (ox * dx + oz * dz)
+    c = ox * ox + oz * oz - radius * radius
+    disc = b * b - 4 * a * c
+    s_side = (-b - np.sqrt(np.maximum(disc, 0))) / np.maximum(2 * a, 1e-12)
+    s_side = np.where((disc >= 0) & (s_side > 0) & (np.abs(oy + s_side * dy) <= height / 2), s_side, np.inf)
+    cap_y = -height / 2 if oy < 0 else height / 2
+    s_cap = (cap_y - oy) / np.where(np.abs(dy) < 1e-12, 1e-12, dy)
+    r2 = (ox + s_cap * dx) ** 2 + (oz + s_cap * dz) ** 2
+    s_cap = np.where((s_cap > 0) & (r2 <= radius * radius) & (abs(oy) > height / 2), s_cap, np.inf)
+    s = np.minimum(s_side, s_cap)
+    code = np.where(np.isinf(s), 0, np.where(s_side <= s_cap, 1, 2))
+    points = origin[None, :] + np.where(np.isinf(s), 0, s)[:, None] * dirs
+    return points, code
+
+
+def render_cylinder(K: np.ndarray, size: tuple[int, int], placement: Placement) -> tuple[np.ndarray, np.ndarray]:
+    """The can's colour layer and coverage in an image of ``size`` (width, height), one ray per pixel."""
+    can: Cylinder = placement.shape
+    R, t = rvec_to_matrix(placement.rvec), np.asarray(placement.tvec, np.float64)
+    x0, y0, x1, y1 = cylinder_window(K, R, t, can, size)
+    v, u = np.mgrid[y0:y1, x0:x1].astype(np.float64)
+    rays = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1], np.ones(u.size)], axis=1)
+    points, code = ray_cylinder(-R.T @ t, rays @ R, can.radius, can.height)
+    hl, wl = can.label.shape[:2]
+    angle = np.arctan2(points[:, 0], -points[:, 2])
+    map_u = ((angle + np.pi) / (2 * np.pi) * wl - 0.5).reshape(u.shape).astype(np.float32)
+    map_v = ((points[:, 1] / can.height + 0.5) * hl - 0.5).reshape(u.shape).astype(np.float32)
+    side = cv2.remap(can.label, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).astype(np.float32)
+    code = code.reshape(u.shape)
+    colour = np.zeros((size[1], size[0], 3), np.float32)
+    alpha = np.zeros((size[1], size[0]), np.float32)
+    colour[y0:y1, x0:x1] = np.where((code == 2)[..., None], np.array(can.cap, np.float32), side)
+    alpha[y0:y1, x0:x1] = code > 0
+    return colour, alpha
+
+
+def cylinder_window(K: np.ndarray, R: np.ndarray, t: np.ndarray, can: Cylinder, size: tuple[int, int]) -> tuple:
+    """The pixel rectangle (x0, y0, x1, y1) holding the can's image: its bounding box's projection,
+    or the whole image when part of that box is behind the camera."""
+    r, h = can.radius, can.height / 2
+    corners = np.array([[x, y, z] for x in (-r, r) for y in (-h, h) for z in (-r, r)]) @ R.T + t
+    if np.any(corners[:, 2] <= 1e-6):
+        return 0, 0, size[0], size[1]
+    uv = corners[:, :2] / corners[:, 2:] * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]
+    x0, y0 = np.clip(np.floor(uv.min(0)).astype(int) - 1, 0, size)
+    x1, y1 = np.clip(np.ceil(uv.max(0)).astype(int) + 2, 0, size)
+    return x0, y0, max(x0, x1), max(y0, y1)
+
+
+def render_objects(K: np.ndarray, backdrop: np.ndarray, placements: list[Placement], seed: int = 0,
+                   noise: float = 2.0) -> np.ndarray:
+    """``backdrop`` (BGR) with the objects drawn far to near, plus Gaussian pixel noise."""
+    size = (backdrop.shape[1], backdrop.shape[0])
+    img = backdrop.astype(np.float32)
+    for p in sorted(placements, key=lambda p: -float(np.linalg.norm(p.tvec))):
+        colour, alpha = (render_box if isinstance(p.shape, Box) else render_cylinder)(K, size, p)
+        img = img * (1 - alpha[..., None]) + colour * alpha[..., None]
+    if noise > 0:
+        img += np.random.default_rng(seed).normal(0, noise, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+
+def orbit_poses(count: int, distance: float, elevations_deg: tuple = (25.0, 45.0), target=(0.0, 0.0, 0.0),
+                seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``count`` camera poses around ``target`` (model frame, y down: cameras above have negative y),
+    spread over the given elevations and evenly in azimuth, with a little seeded jitter."""
+    rng = np.random.default_rng(seed)
+    poses = []
+    for i in range(count):
+        azimuth = 2 * np.pi * i / count + rng.uniform(-0.05, 0.05)
+        elevation = np.radians(elevations_deg[i % len(elevations_deg)] + rng.uniform(-3, 3))
+        d = distance * rng.uniform(0.9, 1.1)
+        eye = np.asarray(target) + d * np.array([np.sin(azimuth) * np.cos(elevation), -np.sin(elevation),
+                                                 -np.cos(azimuth) * np.cos(elevation)])
+        poses.append(look_at(eye, np.asarray(target, np.float64)))
+    return poses
+
+
+def table_texture(seed: int, size_px: int, side: float, markers: tuple = (), marker_side: float = 0.04,
+                  dictionary: int = cv2.aruco.DICT_4X4_50) -> np.ndarray:
+    """A square feature-rich table top of ``side`` metres, with ArUco markers (id, (x, z) centre metres
+    from the table centre, upright as seen from -z) printed on white borders."""
+    from .synthetic import card_texture
+    img = card_texture(seed, size_px, size_px)
+    px = size_px / side
+    aruco = cv2.aruco.getPredefinedDictionary(dictionary)
+    for marker_id, (x, z) in markers:
+        n = int(round(marker_side * px))
+        pad = n // 4
+        tile = np.full((n + 2 * pad, n + 2 * pad), 255, np.uint8)
+        tile[pad:pad + n, pad:pad + n] = cv2.aruco.generateImageMarker(aruco, marker_id, n)
+        u0 = int(round((x + side / 2) * px - tile.shape[1] / 2))
+        v0 = int(round((side / 2 - z) * px - tile.shape[0] / 2))
+        img[v0:v0 + tile.shape[0], u0:u0 + tile.shape[1]] = tile[..., None]
+    return img
+
+
+def tabletop_photo(K: np.ndarray, size: tuple[int, int], placement: Placement, table: np.ndarray, side: float,
+                   floor_y: float, seed: int = 0, noise: float = 2.0) -> np.ndarray:
+    """A photo of one object standing on a square table top (texture ``table``, ``side`` metres, centred
+    under the model origin in the plane y = ``floor_y`` of the model frame, seen from above like a
+    box's TOP: columns along +x, rows along -z)."""
+    from .synthetic import CardPlacement, background, render_scene
+    R, t = rvec_to_matrix(placement.rvec), np.asarray(placement.tvec, np.float64)
+    table_in_model = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    card = CardPlacement(table, side, cv2.Rodrigues(R @ table_in_model)[0].reshape(3),
+                         R @ np.array([0.0, floor_y, 0.0]) + t)
+    backdrop = render_scene(K, size, [card], seed=seed, noise=0.0, backdrop=background(seed, *size))
+    return render_objects(K, backdrop, [placement], seed=seed, noise=noise)
+
+
+def model_views(points: np.ndarray, bbox: np.ndarray, title: str, panel: int = 360) -> np.ndarray:
+    """A 2 x 2 sheet of a model's points (N, 3) seen from the front (-z), the right (+x), the top (-y)
+    and obliquely, each with its bounding box, coloured by height (y)."""
+    lo, hi = np.asarray(bbox, np.float64)
+    centre, radius = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
+    f = panel * 1.6
+    K = np.array([[f, 0, panel / 2 - 0.5], [0, f, panel / 2 - 0.5], [0, 0, 1.0]])
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    edges = [(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1]
+    y = (points[:, 1] - lo[1]) / max(hi[1] - lo[1], 1e-9)
+    colours = cv2.applyColorMap(np.clip(y * 255, 0, 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO)
+    views = {"front": (0, 0, -1), "right": (1, 0, 0), "top": (0, -1, -1e-3), "oblique": (0.6, -0.5, -0.8)}
+    panels = []
+    for name, direction in views.items():
+        d = np.asarray(direction, np.float64)
+        rvec, tvec = look_at(centre + 3.2 * radius * d / np.linalg.norm(d), centre)
+        R = rvec_to_matrix(rvec)
+        img = np.full((panel, panel, 3), 255, np.uint8)
+        uv = cv2.projectPoints(corners, rvec, tvec, K, None)[0].reshape(-1, 2)
+        for i, j in edges:
+            cv2.line(img, tuple(np.rint(uv[i]).astype(int)), tuple(np.rint(uv[j]).astype(int)), (160, 160, 160), 1,
+                     cv2.LINE_AA)
+        depth = points @ R[2]
+        order = np.argsort(-depth)  # far first
+        p = cv2.projectPoints(points[order].astype(np.float64), rvec, tvec, K, None)[0].reshape(-1, 2)
+        for (u, v), c in zip(np.rint(p).astype(int), colours[order, 0]):
+            cv2.circle(img, (int(u), int(v)), 2, tuple(int(x) for x in c), -1)
+        cv2.putText(img, name, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        panels.append(img)
+    sheet = np.vstack([np.hstack(panels[:2]), np.hstack(panels[2:])])
+    size = " x ".join(f"{v:.3f}" for v in hi - lo)
+    cv2.putText(sheet, f"{title}: {len(points)} points, {size} m", (8, sheet.shape[0] - 10),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    return sheet

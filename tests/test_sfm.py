@@ -1,0 +1,134 @@
+"""Models from photographs (structure from motion): a textured box and a can, each photographed 30 times
+on a table, built with ``build_sfm_model`` and found in new scenes as accurately as the box and cylinder
+builders' models of the same objects.
+
+The sfm model's frame is its own (centred on its points' bounding box, y along the table's normal): it is
+tied to the truth's frame once, by the rigid transform that best maps the photos' poses in the model frame
+onto their true poses (no scale: the model's metric scale is under test too).
+"""
+import cv2
+import numpy as np
+import pytest
+
+from common.builders import BOX_FACE_NAMES, build_box_model, build_cylinder_model
+from common.camera import Camera
+from common.geometry import rvec_to_matrix
+from common.models import ModelDatabase
+from common.pipeline import Detector
+from common.render import Box, Cylinder, Placement, orbit_poses, render_objects, table_texture, tabletop_photo
+from common.sfm import SfmError, build_sfm_model
+from common.synthetic import background, card_texture
+from launcher.cli import main
+from test_builders import pose_errors, scene_poses
+
+CAMERA = Camera(800.0, 800.0, 319.5, 239.5, width=640, height=480)
+SIZE = (0.16, 0.12, 0.08)
+RADIUS, HEIGHT = 0.033, 0.12
+MARKERS = ((0, (0.17, 0.17)), (1, (-0.17, 0.17)), (2, (-0.17, -0.17)), (3, (0.17, -0.17)))
+
+
+def photograph(directory, shape, distance: float, floor_y: float, marker_side: float) -> dict:
+    """30 photos around ``shape`` standing on a table with four ArUco markers; their true poses by name."""
+    directory.mkdir()
+    table = table_texture(99, 1000, 0.5, MARKERS, marker_side)
+    poses = {}
+    for i, (rvec, tvec) in enumerate(orbit_poses(30, distance, seed=1)):
+        name = f"photo_{i:02d}.png"
+        cv2.imwrite(str(directory / name), tabletop_photo(CAMERA.K, (640, 480), Placement(shape, rvec, tvec), table,
+                                                          0.5, floor_y, seed=i))
+        poses[name] = (rvec_to_matrix(rvec), tvec)
+    return poses
+
+
+def model_to_truth(built: dict, truth: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid transform (A, b), x_truth = A x_model + b, best mapping the photos' model-frame poses
+    onto their true poses (rotation from the summed relative rotations, translation from the centres)."""
+    U, _, Vt = np.linalg.svd(sum(truth[n][0].T @ R for n, (R, _) in built.items()))
+    A = U @ Vt
+    centres = np.array([-R.T @ t for R, t in built.values()])
+    true_centres = np.array([-truth[n][0].T @ truth[n][1] for n in built])
+    return A, (true_centres - centres @ A.T).mean(0)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """Both objects, their sfm builds (box: self-calibrated, --scale-length; can: known camera, markers)
+    with their frames tied to the truth, and their builds from their own images."""
+    faces = {name: card_texture(10 + i, 480, 360) for i, name in enumerate(BOX_FACE_NAMES)}
+    box, can = Box(faces, SIZE), Cylinder(card_texture(6, 480, 270), RADIUS, HEIGHT)
+    root = tmp_path_factory.mktemp("sfm")
+    box_truth = photograph(root / "box", box, 0.45, SIZE[1] / 2, 0.04)
+    can_truth = photograph(root / "can", can, 0.40, HEIGHT / 2, 0.06)
+    messages = []
+    box_sfm = build_sfm_model(root / "box", "box", scale_length=max(SIZE), progress=messages.append)
+    can_sfm = build_sfm_model(root / "can", "can", marker="DICT_4X4_50:0.06", camera=CAMERA, progress=messages.append)
+    return {"box": (box, box_sfm, model_to_truth(box_sfm.poses, box_truth), build_box_model(faces, SIZE, "box")),
+            "can": (can, can_sfm, model_to_truth(can_sfm.poses, can_truth),
+                    build_cylinder_model(can.label, RADIUS, HEIGHT, "can")),
+            "messages": messages, "root": root}
+
+
+def test_every_photo_reconstructs_with_progress_shown(built):
+    for name in ("box", "can"):
+        assert len(built[name][1].poses) == 30
+    assert any(m.startswith("features 30/30") for m in built["messages"])
+    assert any(m.startswith("registered 30 photos") for m in built["messages"])
+
+
+def test_sfm_frame_is_upright_and_metric(built):
+    """y of the model frame is the truth's y (the table's normal, down); the bounding box is the object's
+    (the box's to 3%; the can's label has no features close to its top rim); the origin is within a few
+    millimetres of the truth's."""
+    for name, size in (("box", SIZE), ("can", (2 * RADIUS, HEIGHT, 2 * RADIUS))):
+        _, result, (A, b), _ = built[name]
+        assert A[1, 1] > np.cos(np.radians(1.0)), name
+        ratio = np.sort(result.model.bbox[1] - result.model.bbox[0]) / np.sort(size)
+        assert np.all(ratio < 1.03) and np.all(ratio > (0.97 if name == "box" else 0.85)), (name, ratio)
+        assert np.linalg.norm(b) < (0.003 if name == "box" else 0.01), (name, b)
+        assert len(result.model.points) > 150
+
+
+@pytest.mark.parametrize("name", ["box", "can"])
+def test_sfm_and_direct_models_find_the_object_within_1cm_and_3deg(built, name):
+    """The same new scenes for both models: the sfm model (compared through the frame tie) and the box or
+    cylinder builder's (its frame is the truth's)."""
+    shape, result, (A, b), direct = built[name]
+    poses = scene_poses(6, 7, (-10, 50), (0.35, 0.55)) if name == "box" else scene_poses(6, 7, (-10, 35), (0.3, 0.45))
+    sfm_detector, direct_detector = Detector(ModelDatabase([result.model]), CAMERA), Detector(ModelDatabase([direct]),
+                                                                                            CAMERA)
+    for i, (rvec, tvec) in enumerate(poses):
+        image = render_objects(CAMERA.K, background(50 + i, 640, 480), [Placement(shape, rvec, tvec)], seed=i)
+        R = rvec_to_matrix(rvec)
+        dt, dr = pose_errors(sfm_detector.detect(image).objects, name, R @ A, R @ b + tvec)
+        assert dt < 0.01 and dr < 3.0, ("sfm", i, dt, dr)
+        dt, dr = pose_errors(direct_detector.detect(image).objects, name, R, tvec)
+        assert dt < 0.01 and dr < 3.0, ("direct", i, dt, dr)
+
+
+def test_photos_that_do_not_reconstruct_get_one_line_errors(tmp_path, capsys):
+    unrelated = tmp_path / "unrelated"
+    unrelated.mkdir()
+    for i in range(5):
+        cv2.imwrite(str(unrelated / f"{i}.png"), card_texture(70 + i, 640, 480))
+    with pytest.raises(SfmError, match="do not reconstruct: too few matches"):
+        build_sfm_model(unrelated, "x", scale_length=0.1, progress=lambda m: None)
+    two = tmp_path / "two"
+    two.mkdir()
+    for j in range(2):  # two objects, six photos each, nothing in common
+        faces = {n: card_texture(40 + 6 * j + i, 480, 360) for i, n in enumerate(BOX_FACE_NAMES)}
+        for i, (rvec, tvec) in enumerate(orbit_poses(30, 0.45, seed=j)[:6]):
+            cv2.imwrite(str(two / f"{j}_{i}.png"), render_objects(CAMERA.K, background(i, 640, 480),
+                                                                  [Placement(Box(faces, SIZE), rvec, tvec)], seed=i))
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["model", "build", "sfm", str(two), "--name", "x", "--out", str(tmp_path), "--scale-length", "0.16"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "disconnected models" in err[-1] and err[-1].startswith("moped: error:")
+    assert not any(line.startswith(("I2", "E2", "W2")) for line in err)  # no COLMAP log lines
+
+
+def test_marker_spec_and_scale_are_checked(built):
+    with pytest.raises(SfmError, match="DICTIONARY:SIDE"):
+        build_sfm_model(built["root"] / "box", "x", marker="DICT_NOPE:0.05")
+    with pytest.raises(SfmError, match="either"):
+        build_sfm_model(built["root"] / "box", "x")
