@@ -9,7 +9,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-MATCHER_MODES = ("moped", "simple", "posesec", "brute")
+MATCHER_MODES = ("moped", "simple", "posesec", "brute", "opencl")
 
 
 class ConfigError(ValueError):
@@ -31,7 +31,9 @@ class MatchingConfig:
     """Feature matching (paper section V-B).
 
     ``mode``: ``moped`` (one kd-tree over all models, k-ANN, per-model ratio test), ``simple`` (one tree,
-    2-NN), ``posesec`` (one tree per model, 2-NN each) or ``brute`` (exact, per model).
+    2-NN), ``posesec`` (one tree per model, 2-NN each), ``brute`` (exact, per model) or ``opencl`` (``brute``
+    on an OpenCL device: ``opencl_device`` is an index or a name substring, empty for the first GPU, else
+    the first device).
     ``ratio`` bounds the *squared* distance ratio d1^2 / d2^2, as the original does.
     """
     mode: str = "moped"
@@ -40,6 +42,7 @@ class MatchingConfig:
     trees: int = 4
     checks: int = 64
     threads: int = 2
+    opencl_device: str = ""
 
 
 @dataclass(frozen=True)

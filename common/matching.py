@@ -1,6 +1,6 @@
 """Step 2, feature matching: correspondences between image features and the model database.
 
-Four modes, as compared in the paper (section V-B, Fig. 5, Table II):
+Five modes, four as compared in the paper (section V-B, Fig. 5, Table II):
 
 - ``moped``: one kd-tree over every model's features, k-ANN; for each model among the k neighbours, the
   ratio test between its two nearest neighbours, or, when only one of the k is of that model, between that
@@ -8,6 +8,8 @@ Four modes, as compared in the paper (section V-B, Fig. 5, Table II):
 - ``simple``: one kd-tree, 2-NN, ratio test whatever the models of the two neighbours.
 - ``posesec``: one kd-tree per model, 2-NN in each, ratio test per model (POSESEQ's matcher).
 - ``brute``: exact 2-NN per model by dense dot products (the paper's GPU matcher, on the CPU).
+- ``opencl``: the same exact 2-NN per model on an OpenCL device (``common/opencl_matching.py``), the same
+  matches as ``brute``; ``brute`` itself when no OpenCL device is found.
 
 Distances are squared Euclidean between unit descriptors; a match passes when d1^2 / d2^2 < ``ratio``.
 """
@@ -60,6 +62,13 @@ class MatchIndex:
         elif config.mode == "posesec":
             self._trees = [self._build(db.descriptors[a:b]) if b - a >= 2 else None
                            for a, b in zip(db.offsets[:-1], db.offsets[1:])]
+        elif config.mode in ("brute", "opencl"):
+            self._rows, self._inv_rows = integer_rows(
+                np.concatenate([m.descriptors for m in db.models] or [np.zeros((0, 128), np.uint8)]))
+            self._opencl = None
+            if config.mode == "opencl":
+                from .opencl_matching import opencl_matcher
+                self._opencl = opencl_matcher(db, config, self._rows, self._inv_rows)
 
     def _build(self, descriptors: np.ndarray):
         cv2.setRNGSeed(_TREE_SEED)
@@ -78,6 +87,13 @@ class MatchIndex:
         checks = dict(checks=self.config.checks)
         out = self._parallel(lambda q: self._tree.knnSearch(q, k, params=checks), queries)
         return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
+
+    def two_nearest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``exact_two_nearest`` of uint8 ``queries``, on the OpenCL device when there is one."""
+        queries, inv_queries = integer_rows(queries)
+        if self._opencl is not None:
+            return self._opencl.two_nearest(queries, inv_queries)
+        return exact_two_nearest(queries, inv_queries, self._rows, self._inv_rows, self.db.offsets)
 
 
 def _ratio_pass(d1: np.ndarray, d2: np.ndarray, ratio: float) -> np.ndarray:
@@ -135,33 +151,51 @@ def _match_posesec(index: MatchIndex, queries: np.ndarray) -> tuple[np.ndarray, 
     return (np.concatenate(qs), np.concatenate(rs)) if qs else (np.zeros(0, np.int64), np.zeros(0, np.int64))
 
 
-def exact_two_nearest(queries: np.ndarray, db: ModelDatabase, chunk: int = 1024):
+def integer_rows(descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 descriptors as float32 rows (exact integers) and their float32 inverse norms (1 for zero rows)."""
+    rows = np.ascontiguousarray(descriptors, dtype=np.float32)
+    norms = np.linalg.norm(rows, axis=1)
+    norms[norms == 0] = 1.0
+    return rows, (1.0 / norms).astype(np.float32)
+
+
+def exact_two_nearest(queries: np.ndarray, inv_queries: np.ndarray, rows: np.ndarray, inv_rows: np.ndarray,
+                      offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact two nearest rows and squared distances of every model, for every query: (Q, M, 2) each.
 
-    Unit vectors: |q - d|^2 = 2 - 2 q.d, so one float32 matrix product per chunk gives all distances.
+    Rows and queries are ``integer_rows``: their float32 dot products are exact integers (< 2^24), and the
+    distance between the unit vectors, |q/|q| - d/|d||^2 = 2 - 2 ((q.d x 1/|q|) x 1/|d|), is rounded in that
+    order, as the OpenCL kernel does, so both give the same bits. Ties go to the lower row.
+    Rows are -1 (distances inf) for models with fewer than two rows. Queries go in chunks of 16M distances.
     """
-    nq, nm = len(queries), len(db.models)
+    nq, nm = len(queries), len(offsets) - 1
+    chunk = max(1, (1 << 24) // max(1, len(rows)))
     best_rows = np.full((nq, nm, 2), -1, np.int64)
     best_d = np.full((nq, nm, 2), np.inf, np.float32)
     for q0 in range(0, nq, chunk):
-        d2 = 2.0 - 2.0 * (queries[q0:q0 + chunk] @ db.descriptors.T)
+        d2 = queries[q0:q0 + chunk] @ rows.T
+        d2 *= inv_queries[q0:q0 + chunk, None]
+        d2 *= inv_rows
+        d2 *= -2.0
+        d2 += 2.0
         np.maximum(d2, 0.0, out=d2)
-        for m, (a, b) in enumerate(zip(db.offsets[:-1], db.offsets[1:])):
+        at = np.arange(len(d2))
+        for m, (a, b) in enumerate(zip(offsets[:-1], offsets[1:])):
             if b - a < 2:
                 continue
             part = d2[:, a:b]
-            two = np.argpartition(part, 1, axis=1)[:, :2]
-            dd = np.take_along_axis(part, two, axis=1)
-            swap = dd[:, 1] < dd[:, 0]
-            two[swap] = two[swap][:, ::-1]
-            dd[swap] = dd[swap][:, ::-1]
-            best_rows[q0:q0 + chunk, m] = two + a
-            best_d[q0:q0 + chunk, m] = dd
+            first = np.argmin(part, axis=1)
+            best_d[q0:q0 + chunk, m, 0] = part[at, first]
+            part[at, first] = np.inf
+            second = np.argmin(part, axis=1)
+            best_d[q0:q0 + chunk, m, 1] = part[at, second]
+            best_rows[q0:q0 + chunk, m, 0] = first + a
+            best_rows[q0:q0 + chunk, m, 1] = second + a
     return best_rows, best_d
 
 
 def _match_brute(index: MatchIndex, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    rows, dists = exact_two_nearest(queries, index.db)
+    rows, dists = index.two_nearest(queries)
     ok = (rows[:, :, 1] >= 0) & _ratio_pass(dists[:, :, 0], dists[:, :, 1], index.config.ratio)
     qi, mi = np.nonzero(ok)
     return qi, rows[qi, mi, 0]
@@ -181,8 +215,8 @@ def match_features(features: Features, index: MatchIndex) -> Matches:
         qi, rows = _match_simple(index, queries)
     elif mode == "posesec":
         qi, rows = _match_posesec(index, queries)
-    elif mode == "brute":
-        qi, rows = _match_brute(index, queries)
+    elif mode in ("brute", "opencl"):
+        qi, rows = _match_brute(index, features.descriptors)
     else:
         raise ValueError(f"unknown matcher mode '{mode}'")
     model = db.model_of_row[rows]
