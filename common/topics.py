@@ -1,0 +1,70 @@
+"""Topic names of the dataflow, under one configurable prefix (default ``moped/``).
+
+| topic | carries | from -> to |
+|---|---|---|
+| ``frames/<r>`` | Frame (image bytes) | source -> extraction replica r (frames go round-robin) |
+| ``features/<r>`` | Features | extraction -> matching replica r |
+| ``matches`` | Matches | matching -> clustering, merging, filtering |
+| ``plan/<pass>`` | Plan (cluster ids, sizes, assignment) | clustering (pass coarse) / merging (fine) -> merging / filtering |
+| ``work/<pass>/<worker>`` | Work (clusters with their points) | scheduler -> one worker |
+| ``hypotheses/<pass>`` | Hypotheses | workers -> merging (coarse) / filtering (fine) |
+| ``detections`` | Detections | filtering -> sink |
+| ``control/end`` | EndOfStream | source -> sink |
+| ``alive/<node>``, ``alive/worker/<pass>/<id>`` | liveliness tokens | every process |
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+PASSES = ("coarse", "fine")
+
+
+@dataclass(frozen=True)
+class Topics:
+    prefix: str = "moped/"
+
+    def _k(self, *parts: object) -> str:
+        return self.prefix.rstrip("/") + "/" + "/".join(str(p) for p in parts)
+
+    def frames(self, replica: int) -> str:
+        return self._k("frames", replica)
+
+    def features(self, replica: int) -> str:
+        return self._k("features", replica)
+
+    @property
+    def matches(self) -> str:
+        return self._k("matches")
+
+    def plan(self, pass_name: str) -> str:
+        return self._k("plan", pass_name)
+
+    def work(self, pass_name: str, worker: str) -> str:
+        return self._k("work", pass_name, worker)
+
+    def hypotheses(self, pass_name: str) -> str:
+        return self._k("hypotheses", pass_name)
+
+    @property
+    def detections(self) -> str:
+        return self._k("detections")
+
+    @property
+    def end(self) -> str:
+        return self._k("control", "end")
+
+    def alive(self, node: str) -> str:
+        return self._k("alive", node)
+
+    def worker_alive(self, pass_name: str, worker: str) -> str:
+        return self._k("alive", "worker", pass_name, worker)
+
+    def workers_alive(self, pass_name: str) -> str:
+        return self._k("alive", "worker", pass_name, "*")
+
+    @property
+    def everything(self) -> str:
+        return self._k("**")
+
+    def all_alive(self) -> str:
+        return self._k("alive", "**")
