@@ -92,9 +92,15 @@ class ClusterData:
 
 @dataclass
 class Work:
+    """Clusters for one worker, with everything needed to process them (camera matrix ``K``, the pass's
+    RANSAC parameters and seed), so that a worker attached at run time needs no configuration."""
     frame_id: int
     pass_name: str
+    pass_index: int
     worker: str
+    K: np.ndarray
+    ransac: dict
+    seed: int
     clusters: list  # of ClusterData
     stamps: dict = field(default_factory=dict)
 
@@ -148,9 +154,19 @@ class EndOfStream:
     stamps: dict = field(default_factory=dict)
 
 
+@dataclass
+class FrameDropped:
+    """A frame that will not complete: which stage gave it up and why (one line)."""
+    frame_id: int
+    name: str
+    stage: str
+    reason: str
+    stamps: dict = field(default_factory=dict)
+
+
 MESSAGE_TYPES = {cls.__name__: cls for cls in (Frame, FeaturesMsg, MatchesMsg, Plan, ClusterData, Work,
                                                HypothesisData, Hypotheses, DetectionData, Detections,
-                                               EndOfStream)}
+                                               EndOfStream, FrameDropped)}
 _NESTED = {("Work", "clusters"): ClusterData, ("Hypotheses", "results"): HypothesisData,
            ("Detections", "objects"): DetectionData}
 

@@ -10,6 +10,7 @@
 | ``hypotheses/<pass>`` | Hypotheses | workers -> merging (coarse) / filtering (fine) |
 | ``detections`` | Detections | filtering -> sink |
 | ``control/end`` | EndOfStream | source -> sink |
+| ``control/dropped`` | FrameDropped (frame id, stage, reason) | any stage -> source, sink |
 | ``alive/<node>``, ``alive/worker/<pass>/<id>`` | liveliness tokens | every process |
 """
 from __future__ import annotations
@@ -52,6 +53,10 @@ class Topics:
     @property
     def end(self) -> str:
         return self._k("control", "end")
+
+    @property
+    def dropped(self) -> str:
+        return self._k("control", "dropped")
 
     def alive(self, node: str) -> str:
         return self._k("alive", node)

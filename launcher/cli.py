@@ -12,7 +12,7 @@ from common.camera import Camera, CameraError, load_camera, parse_intrinsics
 from common.config import ConfigError, DetectorConfig, MATCHER_MODES, parse_set_options
 from common.features import ImageError, read_image
 from common.models import ModelError, load_database, read_model, write_native_model
-from common.pipeline import Detection, DetectionResult, Detector
+from common.pipeline import Detection, Detector
 
 
 # Modules that add their own subcommands: add_commands(subparsers) for top-level commands,
@@ -72,14 +72,15 @@ def load_models_or_fail(path: str):
     return db
 
 
-def format_result(image: str, result: DetectionResult, as_json: bool) -> str:
+def format_result(image: str, objects: list[Detection], timings_ms: dict, latency_ms: float,
+                  as_json: bool) -> str:
     """One image's result: the original MOPED's text form, or exactly one JSON line."""
     if as_json:
-        return json.dumps({"image": image, "objects": [o.to_json() for o in result.objects],
-                           "latency_ms": round(result.latency_ms, 3),
-                           "timings_ms": {k: round(v, 3) for k, v in result.timings_ms.items()}})
-    lines = [f"{image}: Found {len(result.objects)} objects"]
-    for o in result.objects:
+        return json.dumps({"image": image, "objects": [o.to_json() for o in objects],
+                           "latency_ms": round(latency_ms, 3),
+                           "timings_ms": {k: round(v, 3) for k, v in timings_ms.items()}})
+    lines = [f"{image}: Found {len(objects)} objects"]
+    for o in objects:
         t, q = o.tvec, o.quaternion
         lines.append(f"  {o.model}  translation [{t[0]:.6g} {t[1]:.6g} {t[2]:.6g}]  "
                      f"quaternion [{q[0]:.6g} {q[1]:.6g} {q[2]:.6g} {q[3]:.6g}]  score {o.score:.2f}")
@@ -104,7 +105,7 @@ def cmd_detect(args) -> int:
             print(f"moped: error: {exc}", file=sys.stderr)
             status = 1
             continue
-        print(format_result(path, result, args.json), flush=True)
+        print(format_result(path, result.objects, result.timings_ms, result.latency_ms, args.json), flush=True)
         if args.overlay:
             import cv2
             out = Path(args.overlay) / (Path(path).stem + ".png")

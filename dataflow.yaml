@@ -1,0 +1,41 @@
+# The MOPED graph (see launcher/dataflow.py for the schema). `moped launch` runs it; any value here can
+# be overridden on its command line (--models, --camera, --seed, --matcher, --set section.key=value).
+zenoh:
+  listen: tcp/127.0.0.1:7447     # the launcher's router; other processes connect here (0 = any free port)
+  prefix: moped/
+models: null                     # a folder of model files; null = the embedded demo's cards
+camera: null                     # ROS camera_info YAML; null = the demo's camera
+config:                          # DetectorConfig overrides (common/config.py holds the paper's defaults)
+  seed: 0
+nodes:
+  - id: source
+    outputs: [frames]
+    queue_size: 4                # frames in flight; file inputs wait, a live camera drops
+    queue_policy: backpressure
+  - id: extraction
+    replicas: 1
+    inputs: {frames: source/frames}
+    outputs: [features]
+  - id: matching
+    replicas: 1
+    inputs: {features: extraction/features}
+    outputs: [matches]
+  - id: clustering
+    inputs: {matches: matching/matches}
+    outputs: [clusters]
+  - id: coarse
+    replicas: 2                  # RANSAC/LM workers of the coarse pass; `moped worker` attaches more
+    inputs: {clusters: clustering/clusters}
+    outputs: [hypotheses]
+  - id: merging
+    inputs: {matches: matching/matches, hypotheses: coarse/hypotheses}
+    outputs: [clusters]
+  - id: fine
+    replicas: 1
+    inputs: {clusters: merging/clusters}
+    outputs: [hypotheses]
+  - id: filtering
+    inputs: {matches: matching/matches, hypotheses: fine/hypotheses}
+    outputs: [detections]
+  - id: sink
+    inputs: {detections: filtering/detections}

@@ -1,0 +1,45 @@
+"""Stage 1, feature extraction: Frame -> FeaturesMsg (SIFT), one replica per ``frames/<r>`` topic."""
+import time
+
+from common.features import ImageError, decode_image, extract_features, to_gray
+from common.messages import FeaturesMsg, Frame, FrameDropped, stamp
+from stages.node import Node, NodeSpec, log, stage_main
+
+import numpy as np
+
+
+def frame_image(frame: Frame) -> np.ndarray:
+    """The decoded pixels of a Frame message."""
+    if frame.encoding == "raw":
+        if frame.dtype != "uint8" or len(frame.data) != int(np.prod(frame.shape)) or len(frame.shape) not in (2, 3):
+            raise ImageError(f"{frame.name}: raw pixels do not fill shape {frame.shape} of {frame.dtype}")
+        return np.frombuffer(frame.data, dtype=np.uint8).reshape(frame.shape)
+    return decode_image(frame.data, frame.name)
+
+
+def run(spec: NodeSpec) -> None:
+    node, config, camera = Node(spec), spec.detector_config(), spec.camera_model()
+    matchers = spec.replicas.get("matching", 1)
+    node.subscribe(node.topics.frames(spec.replica), Frame)
+    node.announce()
+
+    def on_frame(topic: str, frame: Frame) -> None:
+        start = time.time()
+        t0 = time.perf_counter()
+        try:
+            image = frame_image(frame)
+        except (ImageError, ValueError) as exc:
+            log(spec.node, f"frame {frame.frame_id}: {exc}")
+            node.put(node.topics.dropped, FrameDropped(frame.frame_id, frame.name, "extraction", str(exc)))
+            return
+        features = extract_features(to_gray(image), config.extraction, camera)
+        ms = (time.perf_counter() - t0) * 1000
+        node.put(node.topics.features(frame.frame_id % matchers),
+                 FeaturesMsg(frame.frame_id, frame.name, features.xy, features.descriptors, {"extract": ms},
+                             stamp(frame.stamps, "extract", start)))
+
+    node.run(on_frame)
+
+
+if __name__ == "__main__":
+    stage_main(run)

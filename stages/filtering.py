@@ -1,0 +1,44 @@
+"""Stage 7, pose filtering: the fine hypotheses of a frame -> Detections."""
+import time
+
+from common.merging import filter_poses
+from common.messages import DetectionData, Detections, Hypotheses, MatchesMsg, Plan, stamp
+from common.models import load_database
+from common.pipeline import to_detections
+from stages.node import Node, NodeSpec, PassCollector, log, matches_from, stage_main
+
+
+def run(spec: NodeSpec) -> None:
+    config, camera = spec.detector_config(), spec.camera_model()
+    db, errors = load_database(spec.models)
+    for line in errors:
+        log(spec.node, line)
+    corners = [m.bbox_corners() for m in db.models]
+    node, collector = Node(spec), PassCollector()
+    node.subscribe(node.topics.matches, MatchesMsg)
+    node.subscribe(node.topics.plan("fine"), Plan)
+    node.subscribe(node.topics.hypotheses("fine"), Hypotheses)
+    node.announce()
+
+    def on_message(topic: str, msg) -> None:
+        kind = {MatchesMsg: "matches", Plan: "plan", Hypotheses: "results"}[type(msg)]
+        state = collector.add(msg.frame_id, kind, msg)
+        if state is None:
+            return
+        start = time.time()
+        plan, matches = state["plan"], matches_from(state["matches"])
+        fine_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
+        t0 = time.perf_counter()
+        final = filter_poses(matches, collector.hypotheses(state), camera.K, config.filter, corners)
+        objects = to_detections(db, matches, final, camera.K, config.fine.max_error_sq)
+        ms = (time.perf_counter() - t0) * 1000
+        node.put(node.topics.detections, Detections(
+            msg.frame_id, state["matches"].name,
+            [DetectionData(o.model, o.rvec, o.tvec, o.score, o.inliers) for o in objects],
+            {**plan.timings_ms, "fine": fine_ms, "filter": ms}, stamp(plan.stamps, "filter", start)))
+
+    node.run(on_message)
+
+
+if __name__ == "__main__":
+    stage_main(run)

@@ -1,0 +1,33 @@
+"""Stage 2, matching: FeaturesMsg -> MatchesMsg against the model database."""
+import time
+
+from common.features import Features
+from common.matching import MatchIndex, match_features
+from common.messages import FeaturesMsg, MatchesMsg, stamp
+from common.models import load_database
+from stages.node import Node, NodeSpec, log, stage_main
+
+
+def run(spec: NodeSpec) -> None:
+    config = spec.detector_config()
+    db, errors = load_database(spec.models)
+    for line in errors:
+        log(spec.node, line)
+    index = MatchIndex(db, config.matching)
+    node = Node(spec)
+    node.subscribe(node.topics.features(spec.replica), FeaturesMsg)
+    node.announce()
+
+    def on_features(topic: str, msg: FeaturesMsg) -> None:
+        start = time.time()
+        t0 = time.perf_counter()
+        m = match_features(Features(msg.xy, msg.descriptors), index)
+        ms = (time.perf_counter() - t0) * 1000
+        node.put(node.topics.matches, MatchesMsg(msg.frame_id, msg.name, m.query, m.row, m.model, m.xy, m.xyz,
+                                                 {**msg.timings_ms, "match": ms}, stamp(msg.stamps, "match", start)))
+
+    node.run(on_features)
+
+
+if __name__ == "__main__":
+    stage_main(run)

@@ -1,0 +1,36 @@
+"""Stage 5, cluster merging: the coarse hypotheses of a frame -> the fine pass's plan and work."""
+import dataclasses
+import time
+
+from common.merging import merge_clusters
+from common.messages import Hypotheses, MatchesMsg, Plan, stamp
+from stages.node import Node, NodeSpec, PassCollector, WorkerPool, matches_from, stage_main
+
+
+def run(spec: NodeSpec) -> None:
+    node, config, camera = Node(spec), spec.detector_config(), spec.camera_model()
+    pool, collector = WorkerPool(node, "fine"), PassCollector()
+    node.subscribe(node.topics.matches, MatchesMsg)
+    node.subscribe(node.topics.plan("coarse"), Plan)
+    node.subscribe(node.topics.hypotheses("coarse"), Hypotheses)
+    node.announce()
+
+    def on_message(topic: str, msg) -> None:
+        kind = {MatchesMsg: "matches", Plan: "plan", Hypotheses: "results"}[type(msg)]
+        state = collector.add(msg.frame_id, kind, msg)
+        if state is None:
+            return
+        start = time.time()
+        plan = state["plan"]
+        coarse_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
+        t0 = time.perf_counter()
+        merged = merge_clusters(matches_from(state["matches"]), collector.hypotheses(state), camera.K, config.merge)
+        ms = (time.perf_counter() - t0) * 1000
+        pool.dispatch(msg.frame_id, merged, camera.K, dataclasses.asdict(config.fine), config.seed, 1,
+                      {**plan.timings_ms, "coarse": coarse_ms, "merge": ms}, stamp(plan.stamps, "merge", start))
+
+    node.run(on_message)
+
+
+if __name__ == "__main__":
+    stage_main(run)

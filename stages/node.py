@@ -1,0 +1,248 @@
+"""What every stage process shares: its zenoh session, inbox, liveliness token and event loop.
+
+A stage is a small loop over incoming events (as in dora-rs's Python nodes): ``node.subscribe`` topics,
+``node.run(handler)`` calls ``handler(topic, message)`` for each decoded message and the stage publishes its
+result with ``node.put``. A message that does not decode, or that the handler fails on, is logged as one
+line naming the topic and the fault, and the loop goes on. SIGTERM, SIGINT or the death of the launcher
+ends the loop cleanly.
+
+The inbox holds ``queue_size`` frames' worth of messages (a frame brings a stage up to
+``INBOX_MESSAGES_PER_FRAME`` messages: matches, a plan, one result per worker): with ``backpressure`` a full
+inbox blocks zenoh's delivery and so the publisher (publishers block rather than drop); with
+``drop-oldest`` the oldest waiting message is dropped and counted. The source's window of frames in flight
+bounds what the whole graph holds.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from common.camera import Camera
+from common.config import DetectorConfig
+from common.messages import MessageError, Plan, Work, decode, encode
+from common.scheduler import assign_clusters
+from common.topics import Topics
+
+
+INBOX_MESSAGES_PER_FRAME = 16
+
+
+def session_config(mode: str, listen: list[str] = (), connect: list[str] = ()) -> zenoh.Config:
+    """A zenoh configuration with multicast scouting off: processes find each other only through the
+    endpoints given (the launcher's listening router on loopback, by default)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+def log(node: str, text: str) -> None:
+    print(f"moped[{node}]: {text}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class NodeSpec:
+    """How the launcher (or ``moped worker``) configures one stage process; travels as JSON."""
+    node: str
+    stage: str
+    endpoint: str
+    prefix: str = "moped/"
+    replica: int = 0
+    replicas: dict = field(default_factory=dict)
+    queue_size: int = 8
+    queue_policy: str = "backpressure"
+    config: dict = field(default_factory=dict)
+    models: str = ""
+    camera: dict = field(default_factory=dict)
+    options: dict = field(default_factory=dict)
+
+    def detector_config(self) -> DetectorConfig:
+        return DetectorConfig().with_overrides(self.config)
+
+    def camera_model(self) -> Camera:
+        return Camera.from_dict(self.camera)
+
+
+class Node:
+    """One stage process's connection to the graph."""
+
+    def __init__(self, spec: NodeSpec):
+        self.spec = spec
+        self.topics = Topics(spec.prefix)
+        self.session = zenoh.open(session_config("client", connect=[spec.endpoint]))
+        self.inbox: queue.Queue = queue.Queue(maxsize=max(1, spec.queue_size) * INBOX_MESSAGES_PER_FRAME)
+        self.dropped = 0
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: list = []
+        self._tokens: list = []
+        self._stop = threading.Event()
+        self._parent = os.getppid()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: self._stop.set())
+
+    def subscribe(self, key: str, expect: type | None = None) -> None:
+        """Deliver messages on ``key`` (a key expression) to the loop, decoded as ``expect``."""
+        def on_sample(sample: zenoh.Sample) -> None:
+            item = (str(sample.key_expr), sample.payload.to_bytes(), expect)
+            if self.spec.queue_policy == "drop-oldest":
+                while True:
+                    try:
+                        self.inbox.put_nowait(item)
+                        return
+                    except queue.Full:
+                        try:
+                            self.inbox.get_nowait()
+                            self.dropped += 1
+                        except queue.Empty:
+                            pass
+            else:
+                while not self._stop.is_set():
+                    try:
+                        self.inbox.put(item, timeout=0.2)
+                        return
+                    except queue.Full:
+                        continue
+        self._subscribers.append(self.session.declare_subscriber(key, on_sample))
+
+    def announce(self, key: str | None = None) -> None:
+        """Declare a liveliness token (the node's own by default): the launcher and schedulers watch them."""
+        self._tokens.append(self.session.liveliness().declare_token(key or self.topics.alive(self.spec.node)))
+
+    def put(self, key: str, message) -> None:
+        if key not in self._publishers:
+            self._publishers[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+        self._publishers[key].put(encode(message))
+
+    @property
+    def running(self) -> bool:
+        return not self._stop.is_set() and os.getppid() == self._parent
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self, handler) -> None:
+        """Call ``handler(topic, message)`` for each message until stopped; then close the session."""
+        try:
+            while self.running:
+                try:
+                    topic, data, expect = self.inbox.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                try:
+                    handler(topic, decode(data, topic, expect))
+                except MessageError as exc:
+                    log(self.spec.node, f"dropped a message: {exc}")
+                except Exception as exc:  # a stage must survive any single bad input
+                    log(self.spec.node, f"topic {topic}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        for token in self._tokens:
+            token.undeclare()
+        self._tokens.clear()
+        self.session.close()
+
+
+class WorkerPool:
+    """The live RANSAC/LM workers of one pass, from their liveliness tokens, and the dispatch of a frame's
+    clusters to them with best-fit decreasing (common.scheduler)."""
+
+    def __init__(self, node: Node, pass_name: str):
+        self.node, self.pass_name = node, pass_name
+        self.live: set[str] = set()
+        self._lock = threading.Lock()
+        self._sub = node.session.liveliness().declare_subscriber(
+            node.topics.workers_alive(pass_name), self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        worker = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.live.add(worker)
+            else:
+                self.live.discard(worker)
+
+    def workers(self, wait_s: float = 30.0) -> list[str]:
+        """The live workers, waiting up to ``wait_s`` for a first one."""
+        deadline = time.time() + wait_s
+        while True:
+            with self._lock:
+                live = sorted(self.live)
+            if live or time.time() > deadline or not self.node.running:
+                return live
+            time.sleep(0.05)
+
+    def dispatch(self, frame_id: int, clusters: list, K, ransac: dict, seed: int, pass_index: int,
+                 timings_ms: dict, stamps: dict) -> None:
+        """Publish the frame's plan (so the collector knows what to wait for), then each worker's work."""
+        from common.messages import ClusterData
+        workers = self.workers() if clusters else []
+        if clusters and not workers:
+            raise RuntimeError(f"frame {frame_id}: no live {self.pass_name} worker")
+        assignment = assign_clusters([c.size for c in clusters], workers) if clusters else {}
+        plan = Plan(frame_id, self.pass_name, [c.id for c in clusters], [c.size for c in clusters],
+                    {w: [clusters[i].id for i in idx] for w, idx in assignment.items()}, timings_ms, stamps,
+                    sent_at=time.time())
+        self.node.put(self.node.topics.plan(self.pass_name), plan)
+        for worker, idx in assignment.items():
+            if not idx:
+                continue
+            data = [ClusterData(clusters[i].id, clusters[i].model, clusters[i].idx, clusters[i].xy, clusters[i].xyz)
+                    for i in idx]
+            self.node.put(self.node.topics.work(self.pass_name, worker),
+                          Work(frame_id, self.pass_name, pass_index, worker, K, ransac, seed, data, stamps))
+
+
+def stage_main(run) -> None:
+    """Entry point of ``python -m stages.<stage> --spec JSON``: build the spec, run the stage."""
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--spec", required=True, help="the node's NodeSpec as JSON")
+    spec = NodeSpec(**json.loads(parser.parse_args().spec))
+    import cv2
+    cv2.setNumThreads(int(spec.options.get("cv_threads", 1)))
+    run(spec)
+
+
+class PassCollector:
+    """Gathers, per frame, the matches, the plan of one pose-estimation pass and every worker's results;
+    ``add`` returns the frame's complete state once nothing is missing (messages may come in any order)."""
+
+    def __init__(self):
+        self.frames: dict[int, dict] = {}
+
+    def add(self, frame_id: int, kind: str, message) -> dict | None:
+        state = self.frames.setdefault(frame_id, {"results": {}})
+        if kind == "results":
+            for cid, hyps in zip(message.cluster_ids, message.results):
+                state["results"][cid] = hyps
+            state["compute_ms"] = state.get("compute_ms", 0.0) + message.compute_ms
+        else:
+            state[kind] = message
+        if "matches" in state and "plan" in state and set(state["plan"].cluster_ids) <= set(state["results"]):
+            return self.frames.pop(frame_id)
+        return None
+
+    @staticmethod
+    def hypotheses(state: dict) -> list:
+        """The pass's hypotheses in cluster order, as the in-process pipeline lists them."""
+        from common.pose import Hypothesis
+        return [Hypothesis(h.model, h.rvec, h.tvec, h.support, h.score)
+                for cid in state["plan"].cluster_ids for h in state["results"][cid]]
+
+
+def matches_from(msg):
+    from common.matching import Matches
+    return Matches(msg.query, msg.row, msg.model, msg.xy, msg.xyz)

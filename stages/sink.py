@@ -1,0 +1,48 @@
+"""The result sink: Detections -> stdout in frame order, as ``moped detect`` prints them; ends when the
+source's EndOfStream says every frame is accounted for (detected or dropped)."""
+from __future__ import annotations
+
+import sys
+import time
+
+from common.messages import Detections, EndOfStream, FrameDropped
+from common.pipeline import Detection
+from stages.node import Node, NodeSpec, log, stage_main
+
+
+def run(spec: NodeSpec) -> None:
+    from launcher.cli import format_result
+    node = Node(spec)
+    as_json = bool(spec.options.get("json"))
+    node.subscribe(node.topics.detections, Detections)
+    node.subscribe(node.topics.dropped, FrameDropped)
+    node.subscribe(node.topics.end, EndOfStream)
+    node.announce()
+    ready: dict[int, Detections | FrameDropped] = {}
+    state = {"next": 0, "total": None}
+
+    def on_message(topic: str, msg) -> None:
+        if isinstance(msg, EndOfStream):
+            state["total"] = msg.frames
+            for frame_id in msg.dropped:
+                ready.setdefault(frame_id, FrameDropped(frame_id, "", "source", "graph busy"))
+        else:
+            ready[msg.frame_id] = msg
+        while state["next"] in ready:
+            out = ready.pop(state["next"])
+            if isinstance(out, Detections):
+                objects = [Detection(o.model, o.rvec, o.tvec, o.score, o.inliers) for o in out.objects]
+                latency = (time.time() - out.stamps["source"][0]) * 1000 if "source" in out.stamps else 0.0
+                print(format_result(out.name, objects, out.timings_ms, latency, as_json), flush=True)
+            elif out.name:
+                log(spec.node, f"frame {out.frame_id} ({out.name}) dropped by {out.stage}: {out.reason}")
+            state["next"] += 1
+        if state["total"] is not None and state["next"] >= state["total"]:
+            node.stop()
+
+    node.run(on_message)
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    stage_main(run)
