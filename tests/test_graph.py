@@ -1,0 +1,137 @@
+"""The zenoh graph, for real: stage processes and zenoh sessions on loopback, no mocks.
+
+The graph must give the same detections as the in-process pipeline (same functions, same seed), accept a
+worker attached at run time, survive garbage on a topic, and leave no process behind on Ctrl-C.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common.camera import load_camera
+from common.features import read_image
+from common.geometry import quaternion_to_matrix
+from common.models import load_database
+from common.pipeline import Detector
+from launcher.demo import ensure_demo
+from real_data import CAMERA, IMAGES, MODELS, needs_real_data
+from stages.node import session_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class Launch:
+    """``moped launch`` in a subprocess; ``endpoint`` is read from its stderr once the graph listens."""
+
+    def __init__(self, *args):
+        self.proc = subprocess.Popen([sys.executable, "-m", "launcher.cli", "launch", "--listen", "tcp/127.0.0.1:0",
+                                      "--json", *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True)
+        self.stderr: list[str] = []
+        self.endpoint = None
+        self._ready = threading.Event()
+        threading.Thread(target=self._read_stderr, daemon=True).start()
+
+    def _read_stderr(self):
+        for line in self.proc.stderr:
+            self.stderr.append(line)
+            if "graph listening on " in line:
+                self.endpoint = line.split("graph listening on ")[1].split()[0]
+                self._ready.set()
+
+    def wait_listening(self, timeout=60):
+        assert self._ready.wait(timeout), "".join(self.stderr)
+        return self.endpoint
+
+    def results(self, timeout=300):
+        out, _ = self.proc.communicate(timeout=timeout)
+        assert self.proc.returncode == 0, "".join(self.stderr)
+        return [json.loads(line) for line in out.splitlines()]
+
+
+def in_process(models, camera, images, seed=0):
+    db, _ = load_database(models)
+    detector = Detector(db, camera, __import__("common.config", fromlist=["DetectorConfig"]).DetectorConfig(seed=seed))
+    return [detector.detect(read_image(str(p))).objects for p in images]
+
+
+def assert_same(graph_results, reference):
+    assert len(graph_results) == len(reference)
+    for got, want in zip(graph_results, reference):
+        assert [o["model"] for o in got["objects"]] == [o.model for o in want]
+        for g, w in zip(got["objects"], want):
+            np.testing.assert_allclose(g["t"], w.tvec, atol=1e-6)
+            np.testing.assert_allclose(quaternion_to_matrix(g["q"]), quaternion_to_matrix(w.quaternion), atol=1e-6)
+            assert g["inliers"] == w.inliers and abs(g["score"] - w.score) < 1e-6
+
+
+def test_default_launch_runs_the_embedded_demo_like_the_in_process_pipeline():
+    demo = ensure_demo()
+    results = Launch().results()
+    frames = sorted(demo.images.iterdir())
+    assert [r["image"] for r in results] == [str(p) for p in frames]
+    assert all(len(r["objects"]) == 3 for r in results)
+    assert_same(results, in_process(demo.models, demo.camera, frames))
+
+
+@needs_real_data
+def test_real_frames_through_the_graph_equal_in_process_with_an_attached_worker_and_garbage():
+    images = sorted(IMAGES.glob("*.jpg"))
+    launch = Launch("--models", str(MODELS), "--camera", str(CAMERA), "--seed", "3",
+                    "--source", f"images:{IMAGES}")
+    endpoint = launch.wait_listening()
+    seen_workers = set()
+    session = zenoh.open(session_config("client", connect=[endpoint]))
+    try:
+        session.declare_subscriber("moped/hypotheses/**", lambda s: seen_workers.add(
+            __import__("common.messages", fromlist=["decode"]).decode(s.payload.to_bytes()).worker))
+        worker = subprocess.Popen([sys.executable, "-m", "launcher.cli", "worker", "--connect", endpoint,
+                                   "--id", "attached"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+        time.sleep(1.0)
+        session.put("moped/matches", b"\x93garbage that is not a message")
+        results = launch.results()
+    finally:
+        session.close()
+    worker.send_signal(signal.SIGTERM)
+    worker.wait(10)
+    assert_same(results, in_process(MODELS, load_camera(CAMERA), images, seed=3))
+    assert "attached" in seen_workers and {"coarse.0", "coarse.1"} & seen_workers
+    garbage = [line for line in launch.stderr if "topic moped/matches" in line]
+    assert garbage and all("not msgpack" in line or "not a message" in line for line in garbage)
+
+
+def graph_processes(endpoint):
+    """PIDs of processes whose command line names the graph's endpoint (the stages)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if endpoint.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+@needs_real_data
+def test_ctrl_c_stops_every_process_and_exits_zero():
+    launch = Launch("--models", str(MODELS), "--camera", str(CAMERA), "--source", f"images:{IMAGES}/*.jpg")
+    endpoint = launch.wait_listening()
+    deadline = time.time() + 60
+    while len(graph_processes(endpoint)) < 9 and time.time() < deadline:
+        time.sleep(0.2)
+    assert len(graph_processes(endpoint)) >= 9
+    time.sleep(1.0)
+    launch.proc.send_signal(signal.SIGINT)
+    launch.proc.communicate(timeout=30)
+    assert launch.proc.returncode == 0
+    time.sleep(0.5)
+    assert graph_processes(endpoint) == []
