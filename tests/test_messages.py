@@ -16,7 +16,7 @@ SAMPLES = [
     MatchesMsg(3, "a.jpg", np.arange(4, dtype=np.int32), np.arange(4, dtype=np.int64), np.zeros(4, np.int32),
                rng.random((4, 2), dtype=np.float32), rng.random((4, 3), dtype=np.float32)),
     Plan(3, "coarse", [0, 1], [30, 9], {"w0": [0], "w1": [1]}, {"cluster": 2.0}, sent_at=5.0),
-    Work(3, "fine", "w0", [ClusterData(0, 2, np.arange(3, dtype=np.int64), rng.random((3, 2), dtype=np.float32),
+    Work(3, "fine", 1, "w0", np.eye(3), {"iterations": 100}, 7, [ClusterData(0, 2, np.arange(3, dtype=np.int64), rng.random((3, 2), dtype=np.float32),
                                        rng.random((3, 3), dtype=np.float32))]),
     Hypotheses(3, "coarse", "w0", [0, 1], [[HypothesisData(2, rng.random(3), rng.random(3),
                                                            np.arange(7, dtype=np.int64))], []], 1.25),

@@ -1,0 +1,64 @@
+"""``moped bench rotation|zoom|movie|scale|all [--quick] [--json] [--out DIR]``: the paper's benchmarks."""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+from .paper import BENCHMARKS, FULL, QUICK, Sizes, progress
+from .report import machine, write_report
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _clean(value):
+    """JSON-safe: NaN becomes null, numpy scalars plain numbers."""
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if hasattr(value, "item"):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def run(names: list[str], sizes: Sizes, out: Path, as_json: bool = False, quick: bool = False) -> Path:
+    """Run the named benchmarks in one process, print each measurement, write REPORT.md and plots."""
+    info = machine()
+    t0 = time.perf_counter()
+
+    def emit(row: dict) -> None:
+        if as_json:
+            print(json.dumps(_clean(row)), flush=True)
+
+    results = {}
+    for name in names:
+        progress(f"== {name}")
+        results[name] = BENCHMARKS[name](sizes, emit)
+    path = write_report(results, info, out, quick, time.perf_counter() - t0)
+    (out / "results.json").write_text(json.dumps(_clean({"machine": info, "results": results}), indent=1))
+    progress(f"wrote {path}")
+    return path
+
+
+def cmd_bench(args) -> int:
+    names = list(BENCHMARKS) if args.benchmark == "all" else [args.benchmark]
+    out = Path(args.out) if args.out else RESULTS / ("quick" if args.quick else "")
+    path = run(names, QUICK if args.quick else FULL, out, args.json, args.quick)
+    if not args.json:
+        print(path.read_text())
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    p = subparsers.add_parser("bench", help="the paper's benchmarks: Rotation, Zoom, movies, scalability")
+    p.add_argument("benchmark", choices=[*BENCHMARKS, "all"])
+    p.add_argument("--quick", action="store_true", help="a small version of each benchmark (minutes)")
+    p.add_argument("--json", action="store_true", help="one JSON object per line per measurement")
+    p.add_argument("--out", help="folder for REPORT.md, results.json and plots "
+                                 "(default bench/results, bench/results/quick with --quick)")
+    p.set_defaults(func=cmd_bench)
+
