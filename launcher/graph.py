@@ -22,6 +22,7 @@ from pathlib import Path
 import zenoh
 
 from common.camera import Camera
+from common.config import ConfigError, DetectorConfig, parse_set_options
 from common.topics import Topics
 from launcher.dataflow import Dataflow, DataflowError, load_dataflow
 from stages.node import NodeSpec, session_config
@@ -150,7 +151,7 @@ class Graph:
 
 
 def cmd_launch(args) -> int:
-    from launcher.cli import camera_from_args, config_from_args, fail
+    from launcher.cli import camera_from_args, fail
     from launcher.demo import ensure_demo
     try:
         flow = load_dataflow(args.dataflow or DEFAULT_DATAFLOW)
@@ -165,34 +166,33 @@ def cmd_launch(args) -> int:
             camera = load_camera(flow.camera)
         except CameraError as exc:
             fail(str(exc))
-    if models is None or camera is None or source is None:
+    if models is None and source is None:
         demo = ensure_demo()
         log(f"embedded demo input: {demo.images} (models {demo.models})")
-        models, camera = models or str(demo.models), camera or demo.camera
-        source = source or f"images:{demo.images}"
+        models, camera, source = str(demo.models), camera or demo.camera, f"images:{demo.images}"
+    missing = [name for name, value in (("--models", models), ("--camera or --intrinsics", camera),
+                                        ("--source", source)) if value is None]
+    if missing:
+        fail(f"launch needs {', '.join(missing)} (or none of them, for the embedded demo)")
     from stages.source import SourceError, parse_source
     try:
         parse_source(source)
     except SourceError as exc:
         fail(str(exc))
-    config = config_from_args(args).with_overrides(flow.config) if flow.config else config_from_args(args)
-    overrides = {**flow.config}
+    overrides = {**flow.config, **parse_set_options(args.set)}
     if args.seed is not None:
         overrides["seed"] = args.seed
     if args.matcher is not None:
         overrides["matching.mode"] = args.matcher
-    overrides.update(_set_options(args))
-    del config
     try:
-        graph = Graph(flow, str(models), camera, overrides, source, args.json, args.frames)
+        DetectorConfig().with_overrides(overrides)  # reject a bad key here, before any process starts
+    except ConfigError as exc:
+        fail(f"{args.dataflow or DEFAULT_DATAFLOW}: config: {exc}")
+    try:
+        graph = Graph(flow, str(models), camera, overrides, source, args.json, args.frames, args.cv_threads)
         return graph.run()
     except RuntimeError as exc:
         fail(str(exc))
-
-
-def _set_options(args) -> dict:
-    from common.config import parse_set_options
-    return parse_set_options(args.set)
 
 
 def cmd_worker(args) -> int:
@@ -215,6 +215,8 @@ def add_commands(sub) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per line per frame")
     p.add_argument("--frames", type=int, default=0, help="stop after N frames")
     p.add_argument("--listen", help="the router's endpoint, overriding dataflow.yaml (e.g. tcp/127.0.0.1:0)")
+    p.add_argument("--cv-threads", type=int, default=1,
+                   help="OpenCV threads per stage process (1 suits pipelining; the cores for one frame at a time)")
     add_detector_options(p, models_required=False)
     p.set_defaults(func=cmd_launch)
     p = sub.add_parser("worker", help="attach one more RANSAC/LM worker to a running graph")

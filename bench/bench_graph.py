@@ -1,0 +1,142 @@
+"""Benchmark of the zenoh graph against the in-process pipeline on the real MOPED frames, in one run.
+
+    python -m bench.bench_graph [--rounds N]
+
+Measures: latency per frame in process and through the graph (one frame at a time), throughput one frame
+at a time, pipelined (4 frames in flight), and pipelined with 2 extraction replicas, and the CPU bound
+(cores / single-threaded CPU seconds of one frame, summed over the steps). Writes bench/results/graph.md.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import yaml
+
+from common.camera import load_camera
+from common.config import DetectorConfig
+from common.features import read_image
+from common.models import load_database
+from common.pipeline import Detector
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT.parent / "shared" / "moped-example"
+RESULTS = ROOT / "bench" / "results"
+
+
+def progress(text: str) -> None:
+    print(f"[bench] {text}", file=sys.stderr, flush=True)
+
+
+def in_process(images: list[Path], rounds: int) -> tuple[float, float]:
+    """Median latency (decode + detect, ms) with every core, and single-threaded CPU seconds per frame."""
+    db, _ = load_database(EXAMPLE / "models")
+    camera = load_camera(EXAMPLE / "camera.yaml")
+    detector = Detector(db, camera)
+    detector.detect(read_image(str(images[0])))
+    latencies = []
+    for r in range(rounds):
+        for p in images:
+            t0 = time.perf_counter()
+            detector.detect(read_image(str(p)))
+            latencies.append((time.perf_counter() - t0) * 1000)
+    progress("in-process latency done; now single-threaded CPU time")
+    cv2.setNumThreads(1)
+    single = Detector(db, camera, DetectorConfig(threads=1).with_overrides({"matching.threads": 1}))
+    cpu = []
+    for p in images:
+        c0 = time.process_time()
+        single.detect(read_image(str(p)))
+        cpu.append(time.process_time() - c0)
+    cv2.setNumThreads(os.cpu_count() or 1)
+    return statistics.median(latencies), statistics.median(cpu)
+
+
+def graph_run(images_dir: Path, window: int, extractors: int, cv_threads: int) -> dict:
+    """One ``moped launch`` over the frames in ``images_dir``; latency from the results, throughput from
+    their arrival times."""
+    flow = yaml.safe_load((ROOT / "dataflow.yaml").read_text())
+    flow = copy.deepcopy(flow)
+    for node in flow["nodes"]:
+        if node["id"] == "source":
+            node["queue_size"] = window
+        if node["id"] == "extraction":
+            node["replicas"] = extractors
+    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
+        yaml.safe_dump(flow, f)
+    cmd = [sys.executable, "-m", "launcher.cli", "launch", f.name, "--listen", "tcp/127.0.0.1:0", "--json",
+           "--models", str(EXAMPLE / "models"), "--camera", str(EXAMPLE / "camera.yaml"),
+           "--source", f"images:{images_dir}", "--cv-threads", str(cv_threads)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    arrivals, latencies = [], []
+    for line in proc.stdout:
+        arrivals.append(time.perf_counter())
+        latencies.append(json.loads(line)["latency_ms"])
+    proc.wait()
+    os.unlink(f.name)
+    n = len(arrivals)
+    fps = (n - 1) / (arrivals[-1] - arrivals[0]) if n > 1 else float("nan")
+    return {"frames": n, "fps": fps, "latency_ms": statistics.median(latencies)}
+
+
+def run(rounds: int) -> str:
+    images = sorted((EXAMPLE / "images").glob("*.jpg"))
+    latency_in, cpu_s = in_process(images, rounds)
+    cores = os.cpu_count() or 1
+    bound = cores / cpu_s
+    with tempfile.TemporaryDirectory() as tmp:
+        frames = Path(tmp)
+        for r in range(rounds):
+            for i, p in enumerate(images):
+                (frames / f"r{r}_{i}.jpg").symlink_to(p)
+        runs = {}
+        for label, window, extractors, threads in [("one frame at a time", 1, 1, cores),
+                                                   ("pipelined, 4 in flight", 4, 1, 1),
+                                                   ("pipelined, 2 extraction replicas", 4, 2, 1)]:
+            progress(f"graph: {label}")
+            runs[label] = graph_run(frames, window, extractors, threads)
+    one = runs["one frame at a time"]
+    best = max(r["fps"] for k, r in runs.items() if k != "one frame at a time")
+    lines = [
+        "# The zenoh graph against the in-process pipeline (real MOPED frames)",
+        "",
+        f"{cores} cores; {len(images)} frames x {rounds} rounds; OpenCV {cv2.__version__}.",
+        "",
+        "| run | frames | median latency ms | frames per second |",
+        "|---|---|---|---|",
+        f"| in process (decode + detect, all cores) | {len(images) * rounds} | {latency_in:.0f} | {1000 / latency_in:.2f} |",
+        *[f"| graph: {k} | {r['frames']} | {r['latency_ms']:.0f} | {r['fps']:.2f} |" for k, r in runs.items()],
+        f"| CPU bound: {cores} cores / {cpu_s:.3f} CPU-s per frame (single-threaded, all steps) | | | {bound:.2f} |",
+        "",
+        f"- graph latency / in-process latency: **{one['latency_ms'] / latency_in:.2f}x** (target <= 1.2x)",
+        f"- pipelined / one-at-a-time throughput: **{best / one['fps']:.2f}x** (target >= 1.3x)",
+        f"- pipelined throughput / CPU bound: **{best / bound:.2f}** (target >= 0.8)",
+        "",
+    ]
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "graph.md").write_text("\n".join(lines))
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=3, help="times each real frame is sent")
+    args = parser.parse_args()
+    if not (EXAMPLE / "models").is_dir():
+        print(f"bench: the real MOPED data is not at {EXAMPLE}; nothing to measure", file=sys.stderr)
+        return 1
+    print(run(args.rounds))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
