@@ -3,3 +3,9 @@
 Configuration, camera, model database, message schemas and topic names live here once;
 the in-process pipeline (`common.pipeline`) and the zenoh stages (`stages/`) call the same functions.
 """
+import os
+
+# The steps' matrix products are small; OpenBLAS's extra threads would only spin after each one and take
+# the cores SIFT and FLANN are using (measured: SIFT 172 -> 231 ms right after a BLAS call, 2 cores).
+# Set before numpy is first imported; an explicit OPENBLAS_NUM_THREADS wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
