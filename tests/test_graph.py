@@ -38,7 +38,8 @@ class Launch:
         self.stderr: list[str] = []
         self.endpoint = None
         self._ready = threading.Event()
-        threading.Thread(target=self._read_stderr, daemon=True).start()
+        self._reader = threading.Thread(target=self._read_stderr, daemon=True)
+        self._reader.start()
 
     def _read_stderr(self):
         for line in self.proc.stderr:
@@ -52,9 +53,21 @@ class Launch:
         return self.endpoint
 
     def results(self, timeout=300):
-        out, _ = self.proc.communicate(timeout=timeout)
+        out = self.proc.stdout.read()
+        self.proc.wait(timeout)
+        self._reader.join(10)
         assert self.proc.returncode == 0, "".join(self.stderr)
         return [json.loads(line) for line in out.splitlines()]
+
+
+def wait_for_tokens(session, names, timeout=60):
+    """Block until the liveliness tokens of the named nodes are up."""
+    seen = set()
+    session.liveliness().declare_subscriber("moped/alive/**", lambda s: seen.add(str(s.key_expr)), history=True)
+    deadline = time.time() + timeout
+    while not all(f"moped/alive/{n}" in seen for n in names):
+        assert time.time() < deadline, f"not live: {names}, seen {sorted(seen)}"
+        time.sleep(0.05)
 
 
 def in_process(models, camera, images, seed=0):
@@ -83,10 +96,13 @@ def test_default_launch_runs_the_embedded_demo_like_the_in_process_pipeline():
 
 
 @needs_real_data
-def test_real_frames_through_the_graph_equal_in_process_with_an_attached_worker_and_garbage():
-    images = sorted(IMAGES.glob("*.jpg"))
+def test_real_frames_through_the_graph_equal_in_process_with_an_attached_worker_and_garbage(tmp_path):
+    # The six frames three times over, so that the run outlasts the attached worker's start.
+    images = [tmp_path / f"{r}_{p.name}" for r in range(3) for p in sorted(IMAGES.glob("*.jpg"))]
+    for link in images:
+        link.symlink_to(IMAGES / link.name[2:])
     launch = Launch("--models", str(MODELS), "--camera", str(CAMERA), "--seed", "3",
-                    "--source", f"images:{IMAGES}")
+                    "--source", f"images:{tmp_path}")
     endpoint = launch.wait_listening()
     seen_workers = set()
     session = zenoh.open(session_config("client", connect=[endpoint]))
@@ -94,8 +110,8 @@ def test_real_frames_through_the_graph_equal_in_process_with_an_attached_worker_
         session.declare_subscriber("moped/hypotheses/**", lambda s: seen_workers.add(
             __import__("common.messages", fromlist=["decode"]).decode(s.payload.to_bytes()).worker))
         worker = subprocess.Popen([sys.executable, "-m", "launcher.cli", "worker", "--connect", endpoint,
-                                   "--id", "attached"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
-        time.sleep(1.0)
+                                   "--id", "attached"], cwd=ROOT, stderr=subprocess.DEVNULL)
+        wait_for_tokens(session, ["clustering", "merging", "filtering", "worker/coarse/attached"])
         session.put("moped/matches", b"\x93garbage that is not a message")
         results = launch.results()
     finally:
