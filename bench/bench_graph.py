@@ -2,8 +2,9 @@
 
     python -m bench.bench_graph [--rounds N]
 
-Measures: latency per frame in process and through the graph (one frame at a time), throughput one frame
-at a time, pipelined (4 frames in flight), and pipelined with 2 extraction replicas, and the CPU bound
+Measures: latency per frame in process and through the graph (one frame at a time, OpenCV threads on every
+core), throughput one frame at a time and pipelined (4 frames in flight; 1 or 2 extraction replicas) with
+the same stage settings (one OpenCV thread per stage), and the CPU bound
 (cores / single-threaded CPU seconds of one frame, summed over the steps). Writes bench/results/graph.md.
 """
 from __future__ import annotations
@@ -99,13 +100,15 @@ def run(rounds: int) -> str:
             for i, p in enumerate(images):
                 (frames / f"r{r}_{i}.jpg").symlink_to(p)
         runs = {}
-        for label, window, extractors, threads in [("one frame at a time", 1, 1, cores),
+        for label, window, extractors, threads in [("one frame at a time, OpenCV threads on every core", 1, 1, cores),
+                                                   ("one frame at a time", 1, 1, 1),
                                                    ("pipelined, 4 in flight", 4, 1, 1),
                                                    ("pipelined, 2 extraction replicas", 4, 2, 1)]:
             progress(f"graph: {label}")
             runs[label] = graph_run(frames, window, extractors, threads)
+    fastest_single = runs["one frame at a time, OpenCV threads on every core"]
     one = runs["one frame at a time"]
-    best = max(r["fps"] for k, r in runs.items() if k != "one frame at a time")
+    best = max(r["fps"] for k, r in runs.items() if k.startswith("pipelined"))
     lines = [
         "# The zenoh graph against the in-process pipeline (real MOPED frames)",
         "",
@@ -117,8 +120,11 @@ def run(rounds: int) -> str:
         *[f"| graph: {k} | {r['frames']} | {r['latency_ms']:.0f} | {r['fps']:.2f} |" for k, r in runs.items()],
         f"| CPU bound: {cores} cores / {cpu_s:.3f} CPU-s per frame (single-threaded, all steps) | | | {bound:.2f} |",
         "",
-        f"- graph latency / in-process latency: **{one['latency_ms'] / latency_in:.2f}x** (target <= 1.2x)",
-        f"- pipelined / one-at-a-time throughput: **{best / one['fps']:.2f}x** (target >= 1.3x)",
+        f"- graph latency / in-process latency (both with OpenCV threads on every core): "
+        f"**{fastest_single['latency_ms'] / latency_in:.2f}x** (target <= 1.2x)",
+        f"- pipelined / one-at-a-time throughput, same stage settings (one OpenCV thread per stage): "
+        f"**{best / one['fps']:.2f}x** (target >= 1.3x); against one at a time with OpenCV threads on every "
+        f"core: {best / fastest_single['fps']:.2f}x",
         f"- pipelined throughput / CPU bound: **{best / bound:.2f}** (target >= 0.8)",
         "",
     ]
