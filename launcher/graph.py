@@ -26,6 +26,7 @@ from common.config import ConfigError, DetectorConfig, parse_set_options
 from common.topics import Topics
 from launcher.dataflow import Dataflow, DataflowError, load_dataflow
 from stages.node import NodeSpec, session_config
+from stages.source import EXTERNAL
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATAFLOW = ROOT / "dataflow.yaml"
@@ -53,9 +54,10 @@ class Graph:
     """The processes of one dataflow run, started from a validated Dataflow."""
 
     def __init__(self, flow: Dataflow, models: str, camera: Camera, config: dict, source: str,
-                 as_json: bool = False, frames: int = 0, cv_threads: int = 1):
+                 as_json: bool = False, frames: int = 0, cv_threads: int = 1, record: str | None = None):
         self.flow, self.models, self.camera, self.config = flow, models, camera, config
         self.source, self.as_json, self.frames, self.cv_threads = source, as_json, frames, cv_threads
+        self.record, self.recording = record, None
         self.endpoint = free_endpoint(flow.listen)
         self.topics = Topics(flow.prefix)
         self.processes: list[tuple[str, subprocess.Popen]] = []
@@ -99,6 +101,10 @@ class Graph:
         self._tokens = self.session.liveliness().declare_subscriber(self.topics.all_alive(), self._on_token,
                                                                     history=True)
         log(f"graph listening on {self.endpoint} (attach workers with: moped worker --connect {self.endpoint})")
+        if self.record:
+            from launcher.recording import models_by_name, start_recording
+            self.recording = start_recording(self.session, self.record, self.flow.prefix, [],
+                                             models_by_name(self.models), self.camera)
         expected, sink = [], None
         for node in self.flow.nodes:
             if node.stage == "source":
@@ -110,6 +116,9 @@ class Graph:
                 expected.append(node_id)
                 sink = proc if node.stage == "sink" else sink
         self.wait_alive(expected)
+        if self.source == EXTERNAL:
+            log(f"graph ready, frames from outside (e.g. moped replay FILE --connect {self.endpoint})")
+            return sink
         src = self.flow.node("source")
         self.spawn(self.spec(src.id, "source", 0, src.queue_size, src.queue_policy, source=self.source,
                              frames=self.frames))
@@ -128,6 +137,14 @@ class Graph:
                 log(f"stage {name} did not stop in {grace:.0f} s: killed")
                 proc.kill()
                 proc.wait()
+        if self.recording is not None:
+            from common.recording import RecordingError
+            try:
+                self.recording.close(settle_s=0.2)
+                log(f"recorded {self.recording.received} messages to {self.record}")
+            except RecordingError as exc:
+                log(f"error: {exc}")
+            self.recording = None
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -174,9 +191,9 @@ def cmd_launch(args) -> int:
                                         ("--source", source)) if value is None]
     if missing:
         fail(f"launch needs {', '.join(missing)} (or none of them, for the embedded demo)")
-    from stages.source import SourceError, parse_source
+    from stages.source import SourceError, check_source
     try:
-        parse_source(source)
+        check_source(source)
     except SourceError as exc:
         fail(str(exc))
     overrides = {**flow.config, **parse_set_options(args.set)}
@@ -188,10 +205,12 @@ def cmd_launch(args) -> int:
         DetectorConfig().with_overrides(overrides)  # reject a bad key here, before any process starts
     except ConfigError as exc:
         fail(f"{args.dataflow or DEFAULT_DATAFLOW}: config: {exc}")
+    from common.recording import RecordingError
     try:
-        graph = Graph(flow, str(models), camera, overrides, source, args.json, args.frames, args.cv_threads)
+        graph = Graph(flow, str(models), camera, overrides, source, args.json, args.frames, args.cv_threads,
+                      args.record)
         return graph.run()
-    except RuntimeError as exc:
+    except (RuntimeError, RecordingError) as exc:
         fail(str(exc))
 
 
@@ -211,7 +230,9 @@ def add_commands(sub) -> None:
     from launcher.cli import add_detector_options
     p = sub.add_parser("launch", help="run the dataflow graph (no arguments: the embedded demo input)")
     p.add_argument("dataflow", nargs="?", help=f"dataflow file (default {DEFAULT_DATAFLOW.name})")
-    p.add_argument("--source", help="images:DIR_OR_GLOB, video:FILE or camera:INDEX")
+    p.add_argument("--source", help="images:DIR_OR_GLOB, video:FILE, camera:INDEX, mcap:FILE (a recording's "
+                   "frames) or external (no source: frames come from moped replay)")
+    p.add_argument("--record", metavar="OUT.mcap", help="record every message of the run to an mcap file")
     p.add_argument("--json", action="store_true", help="one JSON object per line per frame")
     p.add_argument("--frames", type=int, default=0, help="stop after N frames")
     p.add_argument("--listen", help="the router's endpoint, overriding dataflow.yaml (e.g. tcp/127.0.0.1:0)")

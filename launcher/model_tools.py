@@ -2,16 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from common.features import ImageError, read_image
-from common.models import ModelError, load_database, write_native_model, write_xml_model
-
-
-def fail(message: str) -> "NoReturn":  # noqa: F821
-    print(f"moped: error: {message}", file=sys.stderr)
-    raise SystemExit(2)
+from common.models import write_native_model, write_xml_model
+from launcher.cli import fail, load_models_or_fail
 
 
 def numbers(text: str, count: int, what: str) -> tuple[float, ...]:
@@ -68,12 +63,7 @@ def cmd_build_sfm(args) -> int:
 
 
 def find_model(models: str, name: str):
-    try:
-        db, errors = load_database(models)
-    except ModelError as exc:
-        fail(str(exc))
-    for line in errors:
-        print(f"moped: warning: {line}", file=sys.stderr)
+    db = load_models_or_fail(models)
     if name not in db.names:
         fail(f"model database {models}: no model named '{name}' (has {', '.join(db.names) or 'none'})")
     return db.models[db.index(name)]

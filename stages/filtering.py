@@ -2,7 +2,7 @@
 import time
 
 from common.merging import filter_poses
-from common.messages import DetectionData, Detections, Hypotheses, MatchesMsg, Plan, stamp
+from common.messages import DetectionData, Detections, stamp
 from common.models import load_database
 from common.pipeline import to_detections
 from stages.node import Node, NodeSpec, PassCollector, log, matches_from, stage_main
@@ -14,15 +14,12 @@ def run(spec: NodeSpec) -> None:
     for line in errors:
         log(spec.node, line)
     corners = [m.bbox_corners() for m in db.models]
-    node, collector = Node(spec), PassCollector()
-    node.subscribe(node.topics.matches, MatchesMsg)
-    node.subscribe(node.topics.plan("fine"), Plan)
-    node.subscribe(node.topics.hypotheses("fine"), Hypotheses)
+    node = Node(spec)
+    collector = PassCollector(node, "fine")
     node.announce()
 
     def on_message(topic: str, msg) -> None:
-        kind = {MatchesMsg: "matches", Plan: "plan", Hypotheses: "results"}[type(msg)]
-        state = collector.add(msg.frame_id, kind, msg)
+        state = collector.add(msg)
         if state is None:
             return
         start = time.time()

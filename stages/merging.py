@@ -3,21 +3,17 @@ import dataclasses
 import time
 
 from common.merging import merge_clusters
-from common.messages import Hypotheses, MatchesMsg, Plan, stamp
+from common.messages import stamp
 from stages.node import Node, NodeSpec, PassCollector, WorkerPool, matches_from, stage_main
 
 
 def run(spec: NodeSpec) -> None:
     node, config, camera = Node(spec), spec.detector_config(), spec.camera_model()
-    pool, collector = WorkerPool(node, "fine"), PassCollector()
-    node.subscribe(node.topics.matches, MatchesMsg)
-    node.subscribe(node.topics.plan("coarse"), Plan)
-    node.subscribe(node.topics.hypotheses("coarse"), Hypotheses)
+    pool, collector = WorkerPool(node, "fine"), PassCollector(node, "coarse")
     node.announce()
 
     def on_message(topic: str, msg) -> None:
-        kind = {MatchesMsg: "matches", Plan: "plan", Hypotheses: "results"}[type(msg)]
-        state = collector.add(msg.frame_id, kind, msg)
+        state = collector.add(msg)
         if state is None:
             return
         start = time.time()

@@ -220,19 +220,24 @@ class PassCollector:
     """Gathers, per frame, the matches, the plan of one pose-estimation pass and every worker's results;
     ``add`` returns the frame's complete state once nothing is missing (messages may come in any order)."""
 
-    def __init__(self):
+    def __init__(self, node: Node, pass_name: str):
+        from common.messages import Hypotheses, MatchesMsg
         self.frames: dict[int, dict] = {}
+        self._kinds = {MatchesMsg: "matches", Plan: "plan", Hypotheses: "results"}
+        node.subscribe(node.topics.matches, MatchesMsg)
+        node.subscribe(node.topics.plan(pass_name), Plan)
+        node.subscribe(node.topics.hypotheses(pass_name), Hypotheses)
 
-    def add(self, frame_id: int, kind: str, message) -> dict | None:
-        state = self.frames.setdefault(frame_id, {"results": {}})
+    def add(self, message) -> dict | None:
+        kind = self._kinds[type(message)]
+        state = self.frames.setdefault(message.frame_id, {"results": {}})
         if kind == "results":
             for cid, hyps in zip(message.cluster_ids, message.results):
                 state["results"][cid] = hyps
-            state["compute_ms"] = state.get("compute_ms", 0.0) + message.compute_ms
         else:
             state[kind] = message
         if "matches" in state and "plan" in state and set(state["plan"].cluster_ids) <= set(state["results"]):
-            return self.frames.pop(frame_id)
+            return self.frames.pop(message.frame_id)
         return None
 
     @staticmethod

@@ -14,6 +14,7 @@ from common.messages import EndOfStream, Frame, MessageError, decode
 from stages.node import Node, NodeSpec, log, stage_main
 
 IMAGE_SUFFIXES = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
+EXTERNAL = "external"  # no source process: frames come from outside the graph (``moped replay``)
 
 
 class SourceError(ValueError):
@@ -21,10 +22,31 @@ class SourceError(ValueError):
 
 
 def parse_source(spec: str) -> tuple[str, str]:
+    if spec == EXTERNAL:
+        return EXTERNAL, ""
     kind, sep, arg = spec.partition(":")
     if not sep or kind not in ("images", "video", "camera", "mcap") or not arg:
-        raise SourceError(f"--source '{spec}': expected images:DIR_OR_GLOB, video:FILE or camera:INDEX")
+        raise SourceError(f"--source '{spec}': expected images:DIR_OR_GLOB, video:FILE, camera:INDEX, mcap:FILE "
+                          f"or {EXTERNAL}")
     return kind, arg
+
+
+def mcap_frames(path: str):
+    """The Frame messages of a recording, in recorded order."""
+    from common.recording import MSGPACK, RecordingError, RecordingReader
+    try:
+        for rec in RecordingReader(path):
+            if rec.encoding == MSGPACK and rec.schema == "moped/Frame":
+                yield decode(rec.data, rec.topic, Frame)
+    except (RecordingError, MessageError) as exc:
+        raise SourceError(f"--source mcap: {exc}") from None
+
+
+def check_source(spec: str) -> None:
+    """SourceError (one line) for a --source that is malformed or, for a recording, unreadable or frameless."""
+    kind, arg = parse_source(spec)
+    if kind == "mcap" and next(mcap_frames(arg), None) is None:
+        raise SourceError(f"--source mcap: recording {arg}: no moped/Frame messages")
 
 
 def image_files(arg: str) -> list[str]:
@@ -44,7 +66,9 @@ def frames(spec: str):
             yield f, IMAGE_SUFFIXES[Path(f).suffix.lower()], Path(f).read_bytes(), []
         return
     if kind == "mcap":
-        raise SourceError("--source mcap: recording is not part of this build yet")
+        for frame in mcap_frames(arg):
+            yield frame.name, frame.encoding, frame.data, frame.shape
+        return
     capture = cv2.VideoCapture(int(arg) if kind == "camera" else arg)
     if not capture.isOpened():
         raise SourceError(f"--source {spec}: cannot open")
