@@ -97,7 +97,11 @@ class Graph:
 
     def start(self) -> subprocess.Popen:
         """Open the router, start every stage, wait for them, start the source; returns the sink process."""
-        self.session = zenoh.open(session_config("router", listen=[self.endpoint]))
+        try:
+            self.session = zenoh.open(session_config("router", listen=[self.endpoint]))
+        except zenoh.ZError as exc:
+            raise RuntimeError(f"cannot listen on {self.endpoint}: {str(exc).split(' at ')[0]} "
+                               f"(another graph running? use --listen tcp/127.0.0.1:0)") from None
         self._tokens = self.session.liveliness().declare_subscriber(self.topics.all_alive(), self._on_token,
                                                                     history=True)
         log(f"graph listening on {self.endpoint} (attach workers with: moped worker --connect {self.endpoint})")
