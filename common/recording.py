@@ -1,0 +1,496 @@
+"""Recordings of the dataflow: every zenoh message of the graph in an mcap file, read back and replayed.
+
+Layout of a recording: one channel per topic (and message type) carrying the message's own msgpack bytes
+(message encoding ``msgpack``, a schema ``moped/<Type>`` per type with a JSON-schema description), log time
+= when the recorder received it, publish time = the sending stage's output stamp (``Plan.sent_at`` for
+plans; the log time where a message has no stamps). A payload that is no valid message is still recorded,
+schemaless (``application/octet-stream``). Beside them, Foxglove views (common.foxglove): ``/moped/image``,
+``/moped/annotations``, ``/moped/scene`` and ``/tf``. Chunks are zstd-compressed and finished at least once
+a second, so a recorder killed mid-run leaves every finished chunk readable (``RecordingReader`` reads front
+to back and needs no summary).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from mcap.exceptions import EndOfFile, InvalidMagic
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
+
+from . import foxglove
+from .camera import Camera
+from .messages import _DTYPES, _NESTED, MESSAGE_TYPES, Detections, Frame, Hypotheses, MessageError, Plan, decode
+from .topics import Topics
+
+MSGPACK, RAW, JSON = "msgpack", "application/octet-stream", "json"
+REPLAYABLE = (MSGPACK, RAW)
+IMAGE_TOPIC, ANNOTATIONS_TOPIC, SCENE_TOPIC, TF_TOPIC = "/moped/image", "/moped/annotations", "/moped/scene", "/tf"
+PIPELINE = ("source", "extract", "match", "cluster", "coarse", "merge", "fine", "filter")
+
+
+class RecordingError(ValueError):
+    """A recording that cannot be written or read; one line naming the file."""
+
+
+_BYTES = {"description": "bytes (msgpack bin)"}
+_PLAIN = {"int": {"type": "integer"}, "float": {"type": "number"}, "str": {"type": "string"}, "bytes": _BYTES,
+          "list": {"type": "array"}, "dict": {"type": "object"}}
+_ARRAY = {"type": "object", "description": "numpy array: raw little-endian bytes of dtype and shape",
+          "properties": {"dtype": {"enum": sorted(_DTYPES)},
+                         "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}}, "data": _BYTES},
+          "required": ["dtype", "shape", "data"]}
+
+
+def _fields_schema(cls: type) -> dict:
+    props, required = {}, []
+    for f in dataclasses.fields(cls):
+        nested = _NESTED.get((cls.__name__, f.name))
+        if f.type == "np.ndarray":
+            props[f.name] = _ARRAY
+        elif nested is not None:
+            item = _fields_schema(nested)
+            props[f.name] = {"type": "array", "items": {"type": "array", "items": item} if cls is Hypotheses else item}
+        else:
+            props[f.name] = _PLAIN[f.type]
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            required.append(f.name)
+    return {"title": cls.__name__, "type": "object", "properties": props, "required": required}
+
+
+def message_schema(cls: type) -> dict:
+    """JSON-schema description of a message type's msgpack map (see common.messages)."""
+    out = _fields_schema(cls)
+    out["title"] = f"moped/{cls.__name__}"
+    out["description"] = (cls.__doc__ or cls.__name__).strip().splitlines()[0]
+    out["properties"] = {"schema": {"const": out["title"]}, "v": {"type": "integer"}, **out["properties"]}
+    out["required"] = ["schema", "v", *out["required"]]
+    return out
+
+
+def _seconds_ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
+def publish_ns(message, log_ns: int) -> int:
+    """When the sending stage put the message out: its own output stamp, else ``log_ns``."""
+    if isinstance(message, Plan) and message.sent_at:
+        return _seconds_ns(message.sent_at)
+    outs = [v[1] for v in getattr(message, "stamps", {}).values() if _is_stamp(v)]
+    return _seconds_ns(max(outs)) if outs else log_ns
+
+
+def _is_stamp(v) -> bool:
+    return isinstance(v, list) and len(v) == 2 and all(isinstance(t, (int, float)) for t in v)
+
+
+def _source_ns(message, log_ns: int) -> int:
+    stamp = message.stamps.get("source")
+    return _seconds_ns(stamp[0]) if _is_stamp(stamp) else log_ns
+
+
+class Recorder:
+    """Writes messages to an mcap file. ``models`` (name -> Model) and ``camera`` give the Foxglove boxes;
+    without them only the images and the object transforms are drawn."""
+
+    def __init__(self, path: str | Path, models: dict | None = None, camera: Camera | None = None,
+                 metadata: dict | None = None, flush_s: float = 1.0, chunk_size: int = 1 << 20):
+        self.path = str(path)
+        try:
+            self._file = open(self.path, "wb")
+        except OSError as exc:
+            raise RecordingError(f"recording {self.path}: {exc.strerror or exc}") from None
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(library="moped-flow recorder")
+        if metadata:
+            self._writer.add_metadata("moped", {k: str(v) for k, v in metadata.items()})
+        self.models, self.camera, self.flush_s = models or {}, camera, flush_s
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple, int] = {}
+        self._sequence: dict[int, int] = {}
+        self._last_flush = time.monotonic()
+        self.counts: dict[str, int] = {}
+
+    def _channel(self, topic: str, schema: str, encoding: str, schema_data: dict | None) -> int:
+        key = (topic, schema, encoding)
+        if key not in self._channels:
+            schema_id = 0
+            if schema:
+                if schema not in self._schemas:
+                    self._schemas[schema] = self._writer.register_schema(
+                        schema, "jsonschema", json.dumps(schema_data).encode())
+                schema_id = self._schemas[schema]
+            self._channels[key] = self._writer.register_channel(topic, encoding, schema_id)
+        return self._channels[key]
+
+    def _write(self, topic: str, schema: str, encoding: str, schema_data, data: bytes, log_ns: int,
+               pub_ns: int) -> None:
+        channel = self._channel(topic, schema, encoding, schema_data)
+        seq = self._sequence[channel] = self._sequence.get(channel, 0) + 1
+        self._writer.add_message(channel, log_time=log_ns, data=data, publish_time=pub_ns, sequence=seq)
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def _json(self, topic: str, schema: str, body: dict, log_ns: int, stamp_ns: int) -> None:
+        self._write(topic, schema, JSON, foxglove.SCHEMAS[schema],
+                    json.dumps(body, separators=(",", ":")).encode(), log_ns, stamp_ns)
+
+    def add(self, topic: str, payload: bytes, log_ns: int) -> None:
+        """Record one zenoh sample, and its Foxglove views when it is a frame or detections."""
+        try:
+            message = decode(payload, topic)
+        except MessageError:
+            self._write(topic, "", RAW, None, payload, log_ns, log_ns)
+            return
+        cls = type(message)
+        self._write(topic, f"moped/{cls.__name__}", MSGPACK, message_schema(cls), payload, log_ns,
+                    publish_ns(message, log_ns))
+        if isinstance(message, Frame):
+            stamp = _source_ns(message, log_ns)
+            try:
+                image = foxglove.compressed_image(message.encoding, message.data, message.shape, stamp)
+            except (ValueError, TypeError):  # pixels that do not decode: the extraction stage reports them
+                return
+            self._json(IMAGE_TOPIC, "foxglove.CompressedImage", image, log_ns, stamp)
+        elif isinstance(message, Detections):
+            stamp = _source_ns(message, log_ns)
+            for tf in foxglove.frame_transforms(message.objects, stamp):
+                self._json(TF_TOPIC, "foxglove.FrameTransform", tf, log_ns, stamp)
+            known = [o for o in message.objects if o.model in self.models]
+            if self.models:
+                self._json(SCENE_TOPIC, "foxglove.SceneUpdate", foxglove.scene_update(known, self.models, stamp),
+                           log_ns, stamp)
+            if self.models and self.camera is not None:
+                self._json(ANNOTATIONS_TOPIC, "foxglove.ImageAnnotations",
+                           foxglove.image_annotations(known, self.models, self.camera, stamp), log_ns, stamp)
+
+    def flush_if_due(self) -> None:
+        """Finish the open chunk and write it out when ``flush_s`` has passed since the last time."""
+        if time.monotonic() - self._last_flush >= self.flush_s:
+            self._writer.flush()
+            self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        self._writer.finish()
+        self._file.close()
+
+
+class LiveRecording:
+    """Records what a zenoh session receives on ``keys`` until ``close``: samples queue up in zenoh's callback
+    (a full queue blocks it, so the graph waits rather than a message being lost) and one thread writes."""
+
+    def __init__(self, session: zenoh.Session, keys: list[str], recorder: Recorder, queue_size: int = 4096):
+        self.recorder = recorder
+        self.received = 0
+        self.error: str | None = None
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._last = time.monotonic()
+        self._thread = threading.Thread(target=self._write_loop, name="recorder", daemon=True)
+        self._thread.start()
+        self._subs = [session.declare_subscriber(k, self._on_sample) for k in keys]
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        self._last = time.monotonic()
+        self.received += 1
+
+    def _write_loop(self) -> None:
+        while True:
+            try:
+                item = self._queue.get(timeout=self.recorder.flush_s)
+            except queue.Empty:
+                item = ()
+            if item is None:
+                return
+            if self.error is not None:
+                continue  # keep draining, so that zenoh's callback never blocks for good
+            try:
+                if item:
+                    self.recorder.add(*item)
+                self.recorder.flush_if_due()
+            except OSError as exc:
+                self.error = f"recording {self.recorder.path}: {exc.strerror or exc}"
+            except Exception as exc:  # whatever goes wrong, the graph must not wait on a dead writer
+                self.error = f"recording {self.recorder.path}: {type(exc).__name__}: {exc}"
+
+    def close(self, settle_s: float = 0.0) -> None:
+        """Stop once nothing has arrived for ``settle_s`` (at most 10 x that), write what is queued, finish the
+        file. RecordingError if writing failed."""
+        deadline = time.monotonic() + 10 * settle_s
+        while time.monotonic() - self._last < settle_s and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for sub in self._subs:
+            sub.undeclare()
+        self._queue.put(None)
+        self._thread.join()
+        if self.error is None:
+            try:
+                self.recorder.close()
+            except OSError as exc:
+                self.error = f"recording {self.recorder.path}: {exc.strerror or exc}"
+        if self.error is not None:
+            raise RecordingError(self.error)
+
+
+@dataclass
+class Recorded:
+    topic: str
+    schema: str
+    encoding: str
+    log_ns: int
+    publish_ns: int
+    data: bytes
+
+
+class _ExactReads:
+    """A file whose short read means its end: mcap's stream reader would otherwise parse a cut-off chunk."""
+
+    def __init__(self, f):
+        self._f = f
+
+    def read(self, n: int) -> bytes:
+        data = self._f.read(n)
+        if len(data) < n:
+            raise EndOfFile()
+        return data
+
+
+class RecordingReader:
+    """The messages of a recording in file order, read front to back: a file cut short (no summary, a last
+    chunk half written) gives every complete chunk and sets ``truncated``. Corrupt content raises
+    RecordingError naming the file."""
+
+    def __init__(self, path: str | Path):
+        self.path = str(path)
+        self.truncated = False
+        self.chunks = 0
+        self.compression: set[str] = set()
+        self.metadata: dict[str, dict] = {}
+
+    def __iter__(self):
+        try:
+            f = open(self.path, "rb")
+        except OSError as exc:
+            raise RecordingError(f"recording {self.path}: {exc.strerror or exc}") from None
+        with f:
+            schemas: dict[int, Schema] = {}
+            channels: dict[int, Channel] = {}
+            records = StreamReader(_ExactReads(f), emit_chunks=True, validate_crcs=True).records
+            while True:
+                try:
+                    record = next(records)
+                except StopIteration:
+                    return
+                except EndOfFile:
+                    self.truncated = True
+                    return
+                except InvalidMagic:
+                    raise RecordingError(f"recording {self.path}: not an mcap file") from None
+                except Exception as exc:  # mcap raises several types for a damaged file
+                    raise RecordingError(f"recording {self.path}: corrupt after {self.chunks} chunks "
+                                         f"({type(exc).__name__})") from None
+                inner = [record]
+                if isinstance(record, Chunk):
+                    try:
+                        inner = breakup_chunk(record, validate_crc=True)
+                    except Exception as exc:  # decompression, CRC or record errors
+                        raise RecordingError(f"recording {self.path}: corrupt chunk {self.chunks + 1} "
+                                             f"({type(exc).__name__})") from None
+                    self.chunks += 1
+                    self.compression.add(record.compression or "none")
+                for r in inner:
+                    if isinstance(r, Schema):
+                        schemas[r.id] = r
+                    elif isinstance(r, Channel):
+                        channels[r.id] = r
+                    elif isinstance(r, Metadata):
+                        self.metadata[r.name] = dict(r.metadata)
+                    elif isinstance(r, Message):
+                        channel = channels.get(r.channel_id)
+                        if channel is None:
+                            raise RecordingError(f"recording {self.path}: message on undeclared channel "
+                                                 f"{r.channel_id}")
+                        schema = schemas.get(channel.schema_id)
+                        yield Recorded(channel.topic, schema.name if schema else "", channel.message_encoding,
+                                       r.log_time, r.publish_time, r.data)
+
+
+def topic_filter(patterns: list[str]):
+    """A predicate over topics: matches one of the zenoh key expressions ``patterns`` (all when empty)."""
+    keys = []
+    for p in patterns:
+        try:
+            keys.append(zenoh.KeyExpr(p))
+        except zenoh.ZError:
+            raise RecordingError(f"--topics '{p}': not a zenoh key expression") from None
+    return lambda topic: not keys or any(k.intersects(zenoh.KeyExpr(topic)) for k in keys)
+
+
+def _frame_id(rec: Recorded) -> int | None:
+    if rec.encoding != MSGPACK:
+        return None
+    try:
+        return decode(rec.data, rec.topic).frame_id
+    except MessageError:
+        return None
+
+
+class _Completions:
+    """Frames the graph has finished (detections or dropped): what paces a --fast replay and ends a replay."""
+
+    def __init__(self, session: zenoh.Session, prefix: str):
+        self.done: set[int] = set()
+        self.cond = threading.Condition()
+        topics = Topics(prefix)
+        self._subs = [session.declare_subscriber(k, self._on_sample) for k in (topics.detections, topics.dropped)]
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            frame_id = decode(sample.payload.to_bytes(), str(sample.key_expr)).frame_id
+        except MessageError:
+            return
+        with self.cond:
+            self.done.add(frame_id)
+            self.cond.notify_all()
+
+    def wait(self, sent: set[int], window: int, stall_s: float, running, strict: bool = True) -> None:
+        """Until fewer than ``window`` of ``sent`` are unfinished; after ``stall_s`` without progress,
+        RecordingError (``strict``) or return."""
+        with self.cond:
+            last, progress = len(self.done), time.monotonic()
+            while len(sent - self.done) >= max(window, 1) and running():
+                self.cond.wait(0.2)
+                if len(self.done) != last:
+                    last, progress = len(self.done), time.monotonic()
+                elif time.monotonic() - progress > stall_s:
+                    if not strict:
+                        return
+                    raise RecordingError(f"replay: no frame finished in {stall_s:.0f} s (is a graph that runs "
+                                         f"downstream of the replayed topics connected?)")
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: float = 1.0, fast: bool = False,
+           loop: bool = False, start_s: float = 0.0, prefix: str = "moped/", window: int = 4,
+           stall_s: float = 60.0, match_s: float = 10.0, linger_s: float = 5.0, running=lambda: True) -> int:
+    """Publish a recording's dataflow messages (not its Foxglove views) on their topics, from ``start_s``
+    seconds in: at their recorded pace divided by ``rate``, or with ``fast`` as soon as fewer than ``window``
+    frames are unfinished in the graph. Publishers block rather than drop; a topic's first message waits up
+    to ``match_s`` for a subscriber. Returns the messages published.
+
+    At the end it waits for the graph to finish the frames it sent (``--fast``: RecordingError after
+    ``stall_s`` without progress; otherwise up to ``linger_s`` without progress), and lingers a moment:
+    a zenoh session closed right after a put can lose that put on its way to some subscribers."""
+    wanted = topic_filter(list(patterns))
+    completions = _Completions(session, prefix)
+    publishers: dict[str, zenoh.Publisher] = {}
+    published, start_ns = 0, int(start_s * 1e9)
+    try:
+        while True:
+            first_ns = t0_ns = None
+            sent: set[int] = set()
+            wall0 = time.monotonic()
+            for rec in RecordingReader(path):
+                if not running():
+                    return published
+                first_ns = rec.log_ns if first_ns is None else first_ns
+                if rec.encoding not in REPLAYABLE or not wanted(rec.topic) or rec.log_ns - first_ns < start_ns:
+                    continue
+                frame_id = _frame_id(rec)
+                if frame_id is not None and frame_id >= 0 and frame_id not in sent:
+                    if fast:
+                        completions.wait(sent, window, stall_s, running)
+                    sent.add(frame_id)
+                if not fast:
+                    t0_ns = rec.log_ns if t0_ns is None else t0_ns
+                    delay = wall0 + (rec.log_ns - t0_ns) / 1e9 / rate - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                if rec.topic not in publishers:
+                    publishers[rec.topic] = session.declare_publisher(
+                        rec.topic, congestion_control=zenoh.CongestionControl.BLOCK,
+                        reliability=zenoh.Reliability.RELIABLE)
+                    deadline = time.monotonic() + match_s
+                    while not publishers[rec.topic].matching_status.matching and time.monotonic() < deadline:
+                        time.sleep(0.02)
+                publishers[rec.topic].put(rec.data)
+                published += 1
+            completions.wait(sent, 1, stall_s if fast else linger_s, running, strict=fast)
+            with completions.cond:
+                completions.done.clear()
+            if not loop or not running():
+                return published
+    finally:
+        time.sleep(0.2)
+        completions.close()
+        for pub in publishers.values():
+            pub.undeclare()
+
+
+@dataclass
+class TraceInfo:
+    """What ``moped trace info`` reports on a recording."""
+    messages: dict  # (topic, schema, encoding) -> count
+    start_ns: int
+    end_ns: int
+    latencies_ms: dict  # pipeline step -> per-frame latencies since the previous step's output
+    busy_ms: dict  # pipeline step -> per-frame time inside the step (its stamps' out - in)
+    end_to_end_ms: list
+    chunks: int
+    compression: set
+    truncated: bool
+    metadata: dict
+
+
+def trace_info(path: str) -> TraceInfo:
+    """Message counts, time span and per-step latencies of a recording, from the stamps it carries."""
+    reader = RecordingReader(path)
+    counts: dict[tuple, int] = {}
+    start = end = None
+    frames: dict[int, dict] = {}
+    for rec in reader:
+        key = (rec.topic, rec.schema, rec.encoding)
+        counts[key] = counts.get(key, 0) + 1
+        start = rec.log_ns if start is None else min(start, rec.log_ns)
+        end = rec.log_ns if end is None else max(end, rec.log_ns)
+        if rec.encoding == MSGPACK and rec.schema in ("moped/Detections", "moped/Hypotheses"):
+            try:
+                message = decode(rec.data, rec.topic, MESSAGE_TYPES[rec.schema[len("moped/"):]])
+            except MessageError:
+                continue
+            frames.setdefault(message.frame_id, {}).update(
+                {k: v for k, v in message.stamps.items() if _is_stamp(v)})
+    latencies: dict[str, list] = {s: [] for s in PIPELINE[1:]}
+    busy: dict[str, list] = {s: [] for s in PIPELINE[1:]}
+    end_to_end = []
+    for stamps in frames.values():
+        steps: dict[str, list] = {}
+        for name, (t_in, t_out) in stamps.items():
+            steps.setdefault(name.split(":")[0], []).append((t_in, t_out))
+        previous = None
+        for step in PIPELINE:
+            if step not in steps:
+                continue
+            out = max(t for _, t in steps[step])
+            if previous is not None:
+                latencies[step].append(1000 * (out - previous))
+                busy[step].append(1000 * max(t_out - t_in for t_in, t_out in steps[step]))
+            previous = out
+        if "source" in steps and "filter" in steps:
+            end_to_end.append(1000 * (max(t for _, t in steps["filter"]) - steps["source"][0][1]))
+    return TraceInfo(counts, start or 0, end or 0, latencies, busy, end_to_end, reader.chunks, reader.compression,
+                     reader.truncated, reader.metadata)
+
+
+def percentiles(values: list, qs=(50, 90, 99)) -> list[float]:
+    return [float(np.percentile(values, q)) for q in qs] + [float(max(values))] if values else []

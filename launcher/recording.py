@@ -1,0 +1,162 @@
+"""``moped record``, ``moped replay`` and ``moped trace info``: mcap recordings of a running graph
+(common.recording holds the recorder, the reader and the replayer; ``moped launch --record`` records too)."""
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+
+import zenoh
+
+from common.camera import Camera
+from common.recording import LiveRecording, Recorder, RecordingError, percentiles, replay, topic_filter, trace_info
+from common.topics import Topics
+from stages.node import session_config
+
+
+def log(text: str) -> None:
+    print(f"moped: {text}", file=sys.stderr, flush=True)
+
+
+def models_by_name(path: str) -> dict:
+    """The models of a database folder by name (for the Foxglove boxes)."""
+    from launcher.cli import load_models_or_fail
+    return {m.name: m for m in load_models_or_fail(path).models}
+
+
+def start_recording(session: zenoh.Session, out: str, prefix: str, topics: list[str], models: dict | None,
+                    camera: Camera | None) -> LiveRecording:
+    """Record ``topics`` (default: everything under ``prefix``) of ``session`` to ``out``."""
+    keys = list(topics) or [Topics(prefix).everything]
+    topic_filter(keys)
+    metadata = {"prefix": prefix, "topics": " ".join(keys)}
+    if camera is not None:
+        metadata["camera"] = json.dumps(camera.to_dict())
+    return LiveRecording(session, keys, Recorder(out, models, camera, metadata))
+
+
+def _open_client(endpoint: str) -> zenoh.Session:
+    from launcher.cli import fail
+    try:
+        return zenoh.open(session_config("client", connect=[endpoint]))
+    except zenoh.ZError:
+        fail(f"cannot connect to {endpoint}")
+
+
+def _until_signal():
+    """An Event set by SIGINT or SIGTERM."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def cmd_record(args) -> int:
+    from launcher.cli import camera_from_args, fail
+    camera = camera_from_args(args)
+    models = models_by_name(args.models) if args.models else None
+    try:
+        topic_filter(args.topics)
+    except RecordingError as exc:
+        fail(str(exc))
+    stop = _until_signal()
+    session = _open_client(args.connect)
+    try:
+        try:
+            live = start_recording(session, args.out, args.prefix, args.topics, models, camera)
+        except RecordingError as exc:
+            fail(str(exc))
+        log(f"recording {', '.join(args.topics) or Topics(args.prefix).everything} from {args.connect} "
+            f"to {args.out} (Ctrl-C to stop)")
+        while not stop.wait(0.2):
+            pass
+        try:
+            live.close()
+        except RecordingError as exc:
+            fail(str(exc))
+    finally:
+        session.close()
+    counts = live.recorder.counts
+    log(f"recorded {live.received} messages ({sum(counts.values())} with the Foxglove views) on "
+        f"{len(counts)} topics to {args.out}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from launcher.cli import fail
+    if args.rate <= 0:
+        fail(f"--rate {args.rate}: must be positive")
+    if not Path(args.file).is_file():
+        fail(f"recording {args.file}: no such file")
+    stop = _until_signal()
+    session = _open_client(args.connect)
+    try:
+        n = replay(args.file, session, args.topics, args.rate, args.fast, args.loop, args.start, args.prefix,
+                   running=lambda: not stop.is_set())
+    except RecordingError as exc:
+        fail(str(exc))
+    finally:
+        session.close()
+    log(f"replayed {n} messages from {args.file}")
+    return 0
+
+
+def cmd_trace_info(args) -> int:
+    from launcher.cli import fail
+    try:
+        info = trace_info(args.file)
+    except RecordingError as exc:
+        fail(str(exc))
+    state = "truncated: no summary, read up to the last complete chunk" if info.truncated else "complete"
+    print(f"{args.file}: {Path(args.file).stat().st_size} bytes, {info.chunks} chunks "
+          f"({', '.join(sorted(info.compression)) or 'unchunked'}), {state}")
+    print(f"duration {(info.end_ns - info.start_ns) / 1e9:.3f} s, {sum(info.messages.values())} messages")
+    for name, values in info.metadata.items():
+        print(f"metadata {name}: " + ", ".join(f"{k}={v}" for k, v in sorted(values.items())))
+    print(f"\n{'topic':<32} {'type':<28} {'encoding':<10} {'messages':>8}")
+    for (topic, schema, encoding), n in sorted(info.messages.items()):
+        print(f"{topic:<32} {schema or '-':<28} {encoding:<10} {n:>8}")
+    print("\nper-stage latency (ms; from the previous stage's output to this stage's, from the recorded stamps)")
+    print(f"{'stage':<12} {'frames':>6} {'p50':>8} {'p90':>8} {'p99':>8} {'max':>8} {'busy p50':>9}")
+    rows = [(s, v, info.busy_ms[s]) for s, v in info.latencies_ms.items()] + [("end-to-end", info.end_to_end_ms, [])]
+    for stage, values, busy in rows:
+        if values:
+            p = percentiles(values)
+            b = f"{percentiles(busy)[0]:>9.2f}" if busy else f"{'':>9}"
+            print(f"{stage:<12} {len(values):>6} {p[0]:>8.2f} {p[1]:>8.2f} {p[2]:>8.2f} {p[3]:>8.2f} {b}")
+    return 0
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("record", help="record a running graph's messages to an mcap file")
+    p.add_argument("out", metavar="OUT.mcap")
+    p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the graph's router endpoint")
+    p.add_argument("--prefix", default="moped/")
+    p.add_argument("--topics", nargs="+", default=[], metavar="PATTERN",
+                   help="zenoh key expressions to record (default: PREFIX**)")
+    p.add_argument("--models", help="model database, for the Foxglove boxes")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--camera", help="ROS camera_info YAML, for the Foxglove image annotations")
+    cam.add_argument("--intrinsics", help="fx,fy,cx,cy (no distortion)")
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("replay", help="publish a recording's messages into a running graph")
+    p.add_argument("file", metavar="IN.mcap")
+    p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the graph's router endpoint")
+    p.add_argument("--prefix", default="moped/", help="the graph's topic prefix (where it reports finished frames)")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--rate", type=float, default=1.0, help="speed factor over the recorded timing")
+    pace.add_argument("--fast", action="store_true",
+                      help="as fast as the graph finishes frames (a few in flight), not the recorded timing")
+    p.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
+    p.add_argument("--start", type=float, default=0.0, metavar="SECONDS", help="skip the first SECONDS")
+    p.add_argument("--topics", nargs="+", default=[], metavar="PATTERN",
+                   help="replay only topics matching these zenoh key expressions")
+    p.set_defaults(func=cmd_replay)
+
+    trace = sub.add_parser("trace", help="look into recordings").add_subparsers(dest="trace_command", required=True)
+    p = trace.add_parser("info", help="topics, message counts, duration, per-stage latency percentiles")
+    p.add_argument("file", metavar="FILE")
+    p.set_defaults(func=cmd_trace_info)

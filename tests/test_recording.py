@@ -1,0 +1,257 @@
+"""Recording and replay, for real: ``moped launch --record``, ``moped record``, ``moped replay`` and
+``--source mcap:`` on stage processes and zenoh sessions on loopback, files read back with mcap's reader.
+
+A recording must hold every message of a run, replay to the same detections (from its frames, or from a
+mid-pipeline topic), survive its recorder being killed, and carry Foxglove views that match Foxglove's schemas.
+"""
+import base64
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from mcap.reader import NonSeekingReader, make_reader
+
+from common.foxglove import SCHEMAS
+from common.messages import Detections, decode
+from common.pipeline import Detection
+from common.recording import MSGPACK, RecordingReader, message_schema, trace_info
+from launcher.cli import main
+from launcher.demo import ensure_demo
+from real_data import CAMERA, IMAGES, MODELS, needs_real_data
+from test_graph import Launch
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "recordings" / "demo.mcap"
+DEMO_CAMERA = ["--intrinsics", "700,700,320,240"]
+
+
+def moped(*args, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "launcher.cli", *map(str, args)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, **kw)
+
+
+def recorded(path, schema: str) -> list:
+    return [decode(r.data, r.topic) for r in RecordingReader(path) if r.schema == schema]
+
+
+def detection_json(msg: Detections) -> list[dict]:
+    return [Detection(o.model, o.rvec, o.tvec, o.score, o.inliers).to_json() for o in msg.objects]
+
+
+def objects(results) -> list:
+    return [r["objects"] for r in results]
+
+
+def replay_into_fresh_graph(recording, *replay_args, graph_args=()):
+    """A graph without a source, fed by ``moped replay``; its printed results."""
+    launch = Launch("--source", "external", *graph_args)
+    endpoint = launch.wait_listening()
+    deadline = time.time() + 60
+    while not any("graph ready" in line for line in launch.stderr) and time.time() < deadline:
+        time.sleep(0.05)
+    done = moped("replay", recording, "--connect", endpoint, *replay_args)
+    assert done.returncode == 0, done.stderr
+    return launch.results()
+
+
+def many_demo_frames(directory: Path, copies: int) -> Path:
+    demo = ensure_demo()
+    directory.mkdir()
+    for k in range(copies):
+        for f in sorted(demo.images.iterdir()):
+            os.symlink(f, directory / f"r{k:02d}_{f.name}")
+    return directory
+
+
+def test_every_message_of_a_104_frame_run_at_full_speed_is_recorded(tmp_path, capsys):
+    demo = ensure_demo()
+    frames = many_demo_frames(tmp_path / "frames", 13)
+    out = tmp_path / "run.mcap"
+    results = Launch("--source", f"images:{frames}", "--models", demo.models, *DEMO_CAMERA,
+                     "--record", out).results()
+    n = len(results)
+    assert n == 104
+    reader = RecordingReader(out)
+    counts = Counter(r.topic for r in reader)
+    assert reader.chunks > 1 and reader.compression == {"zstd"} and not reader.truncated
+    for topic in ("frames/0", "features/0", "matches", "plan/coarse", "plan/fine", "detections"):
+        assert counts[f"moped/{topic}"] == n, topic
+    assert counts["moped/control/end"] == 1
+    for pass_name in ("coarse", "fine"):  # one Work and one Hypotheses per worker a plan gave clusters to
+        plans = recorded(out, "moped/Plan")
+        expected = sum(1 for p in plans if p.pass_name == pass_name for ids in p.assignment.values() if ids)
+        assert sum(c for t, c in counts.items() if t.startswith(f"moped/work/{pass_name}/")) == expected > 0
+        assert counts[f"moped/hypotheses/{pass_name}"] == expected
+    assert counts["/moped/image"] == counts["/moped/annotations"] == counts["/moped/scene"] == n
+    detections = sorted(recorded(out, "moped/Detections"), key=lambda d: d.frame_id)
+    assert [detection_json(d) for d in detections] == objects(results)
+    for r in RecordingReader(out):  # publish time: the sender's output stamp, before the recorder got it
+        if r.schema == "moped/Plan":
+            assert r.publish_ns == round(decode(r.data).sent_at * 1e9) <= r.log_ns
+    assert main(["trace", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "moped/frames/0" in text and "complete" in text
+    for stage in ("extract", "match", "cluster", "coarse", "merge", "fine", "filter", "end-to-end"):
+        assert any(line.split()[:2] == [stage, str(n)] for line in text.splitlines()), stage
+
+
+@needs_real_data
+def test_real_frames_replay_to_identical_detections_from_the_frames_and_from_mid_pipeline(tmp_path):
+    real = ("--models", MODELS, "--camera", CAMERA)
+    out = tmp_path / "real.mcap"
+    first = Launch("--source", f"images:{IMAGES}", *real, "--record", out).results()
+    assert len(first) == 6 and all(r["objects"] for r in first)
+    assert [detection_json(d) for d in sorted(recorded(out, "moped/Detections"), key=lambda d: d.frame_id)] \
+        == objects(first)
+    from_frames = replay_into_fresh_graph(out, "--fast", "--topics", "moped/frames/*", "moped/control/end",
+                                          graph_args=real)
+    assert [r["image"] for r in from_frames] == [r["image"] for r in first]
+    assert objects(from_frames) == objects(first)
+    # matches re-drive clustering -> coarse -> merging -> fine -> filtering -> sink, at twice the recorded pace
+    from_matches = replay_into_fresh_graph(out, "--rate", "2", "--topics", "moped/matches", "moped/control/end",
+                                           graph_args=real)
+    assert [r["image"] for r in from_matches] == [r["image"] for r in first]
+    assert objects(from_matches) == objects(first)
+
+
+def test_a_recorder_killed_mid_run_leaves_every_complete_chunk_readable(tmp_path):
+    demo = ensure_demo()
+    frames = many_demo_frames(tmp_path / "frames", 13)
+    out = tmp_path / "killed.mcap"
+    launch = Launch("--source", f"images:{frames}", "--models", demo.models, *DEMO_CAMERA)
+    endpoint = launch.wait_listening()
+    recorder = subprocess.Popen([sys.executable, "-m", "launcher.cli", "record", out, "--connect", endpoint],
+                                cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while (not out.exists() or out.stat().st_size < 3 << 20) and time.time() < deadline:
+        time.sleep(0.05)
+    recorder.send_signal(signal.SIGKILL)
+    recorder.wait(10)
+    results = launch.results()  # the graph does not notice its recorder's death
+    assert len(results) == 104
+    reader = RecordingReader(out)
+    ours = list(reader)
+    assert reader.truncated and reader.chunks >= 1
+    theirs = []  # mcap's own streaming reader, up to where the cut-off file makes it fail
+    with open(out, "rb") as f:
+        try:
+            for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
+                theirs.append((channel.topic, message.log_time, message.data))
+        except Exception:
+            pass
+    assert [(r.topic, r.log_ns, r.data) for r in ours] == theirs
+    frame_ids = [decode(r.data).frame_id for r in ours if r.topic == "moped/frames/0"]
+    assert frame_ids and frame_ids == list(range(frame_ids[0], frame_ids[0] + len(frame_ids)))
+    assert 0 < len([r for r in ours if r.topic == "moped/detections"]) < 104
+    assert all(decode(r.data) is not None for r in ours if r.encoding == MSGPACK)
+
+
+def test_the_sample_recording_replays_to_its_recorded_detections():
+    demo = ensure_demo()
+    results = Launch("--source", f"mcap:{SAMPLE}", "--models", demo.models, *DEMO_CAMERA).results()
+    detections = sorted(recorded(SAMPLE, "moped/Detections"), key=lambda d: d.frame_id)
+    assert len(results) == len(detections) == 3
+    assert [r["image"] for r in results] == [d.name for d in detections]
+    assert objects(results) == [detection_json(d) for d in detections]
+
+
+def _check(value, schema: dict, where: str = "$") -> None:
+    """``value`` against the JSON-schema subset Foxglove's schemas use (and no field they do not list)."""
+    if "oneOf" in schema:
+        assert value in [o["const"] for o in schema["oneOf"]], where
+        return
+    kind = schema["type"]
+    if kind == "object":
+        assert isinstance(value, dict), where
+        assert set(schema.get("required", [])) <= set(value) <= set(schema["properties"]), where
+        for k, v in value.items():
+            _check(v, schema["properties"][k], f"{where}.{k}")
+    elif kind == "array":
+        assert isinstance(value, list), where
+        for i, v in enumerate(value):
+            _check(v, schema["items"], f"{where}[{i}]")
+    elif kind == "boolean":
+        assert isinstance(value, bool), where
+    elif kind in ("integer", "number"):
+        assert isinstance(value, int if kind == "integer" else (int, float)) and not isinstance(value, bool), where
+        assert schema.get("minimum", value) <= value <= schema.get("maximum", value), where
+    else:
+        assert kind == "string" and isinstance(value, str), where
+        if schema.get("contentEncoding") == "base64":
+            base64.b64decode(value, validate=True)
+
+
+def test_foxglove_channels_decode_with_foxglove_schemas():
+    # facts of Foxglove's published schemas (foxglove-sdk schemas/jsonschema) that the viewer relies on
+    points = SCHEMAS["foxglove.ImageAnnotations"]["properties"]["points"]["items"]
+    assert SCHEMAS["foxglove.CompressedImage"]["required"] == ["timestamp", "frame_id", "data", "format"]
+    assert [o["title"] for o in points["properties"]["type"]["oneOf"]][4] == "LINE_LIST"
+    assert SCHEMAS["foxglove.SceneUpdate"]["properties"]["entities"]["items"]["required"] == [
+        "timestamp", "frame_id", "id", "lifetime", "frame_locked", "metadata", "arrows", "cubes", "spheres",
+        "cylinders", "lines", "triangles", "texts", "models"]
+    assert SCHEMAS["foxglove.FrameTransform"]["required"] == [
+        "timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"]
+    by_topic: dict[str, list] = {}
+    with open(SAMPLE, "rb") as f:  # a complete file: mcap's indexed reader, through the summary
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages():
+            if channel.message_encoding == "json":
+                assert schema.encoding == "jsonschema" and json.loads(schema.data) == SCHEMAS[schema.name]
+                body = json.loads(message.data)
+                _check(body, SCHEMAS[schema.name])
+                by_topic.setdefault(channel.topic, []).append((schema.name, body, message.publish_time))
+            else:
+                assert channel.message_encoding == MSGPACK and schema.encoding == "jsonschema"
+                assert json.loads(schema.data) == message_schema(type(decode(message.data)))
+    detections = sorted(recorded(SAMPLE, "moped/Detections"), key=lambda d: d.frame_id)
+    images, annotations = by_topic["/moped/image"], by_topic["/moped/annotations"]
+    assert {name for name, _, _ in images} == {"foxglove.CompressedImage"} and len(images) == 3
+    for (_, image, _), (_, ann, _), det in zip(images, annotations, detections):
+        assert image["timestamp"] == ann["points"][0]["timestamp"]  # the viewer pairs them by timestamp
+        pixels = cv2.imdecode(np.frombuffer(base64.b64decode(image["data"]), np.uint8), cv2.IMREAD_COLOR)
+        assert image["format"] == "jpeg" and pixels.shape == (480, 640, 3)
+        assert [len(p["points"]) for p in ann["points"]] == [24] * len(det.objects)
+        assert [t["text"].split()[0] for t in ann["texts"]] == [o.model for o in det.objects]
+        assert all(0 <= p["x"] <= 640 and 0 <= p["y"] <= 480 for a in ann["points"] for p in a["points"])
+    scenes = [body for _, body, _ in by_topic["/moped/scene"]]
+    assert [len(s["entities"]) for s in scenes] == [len(d.objects) for d in detections]
+    assert all(len(e["cubes"]) == 1 for s in scenes for e in s["entities"])
+    transforms = [body for _, body, _ in by_topic["/tf"]]
+    assert len(transforms) == sum(len(d.objects) for d in detections)
+    assert {t["child_frame_id"] for t in transforms} == {e["frame_id"] for s in scenes for e in s["entities"]}
+    first = detections[0].objects[0]
+    np.testing.assert_allclose([transforms[0]["translation"][k] for k in "xyz"], first.tvec)
+
+
+def test_bad_input_gets_one_line_naming_it(tmp_path, capsys):
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not an mcap file at all" * 10)
+    corrupt = tmp_path / "corrupt.mcap"
+    data = bytearray(SAMPLE.read_bytes())
+    data[len(data) // 3] ^= 0xFF  # inside the first chunk's compressed data
+    corrupt.write_bytes(bytes(data))
+    cases = [(["trace", "info", str(garbage)], f"recording {garbage}: not an mcap file"),
+             (["trace", "info", str(corrupt)], f"recording {corrupt}: corrupt chunk 1"),
+             (["replay", str(tmp_path / "missing.mcap")], "no such file"),
+             (["launch", "--source", f"mcap:{garbage}", "--models", "x", *DEMO_CAMERA], str(garbage)),
+             (["record", str(tmp_path / "x.mcap"), "--topics", "a//b"], "--topics 'a//b': not a zenoh key"),
+             (["record", str(tmp_path / "x.mcap"), "--connect", "tcp/127.0.0.1:1"], "cannot connect to tcp/127.0.0.1:1")]
+    for argv, text in cases:
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and text in err and len(err.strip().splitlines()) == 1, (argv, err)
+    with open(SAMPLE, "rb") as f:
+        second_chunk = make_reader(f).get_summary().chunk_indexes[1].chunk_start_offset
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(SAMPLE.read_bytes()[:second_chunk + 1000])
+    info = trace_info(str(cut))
+    assert info.truncated and info.chunks == 1 and sum(info.messages.values()) > 0
