@@ -54,10 +54,11 @@ def in_process(images: list[Path], rounds: int) -> tuple[float, float]:
     cv2.setNumThreads(1)
     single = Detector(db, camera, DetectorConfig(threads=1).with_overrides({"matching.threads": 1}))
     cpu = []
-    for p in images:
-        c0 = time.process_time()
-        single.detect(read_image(str(p)))
-        cpu.append(time.process_time() - c0)
+    for r in range(rounds):
+        for p in images:
+            c0 = time.process_time()
+            single.detect(read_image(str(p)))
+            cpu.append(time.process_time() - c0)
     cv2.setNumThreads(os.cpu_count() or 1)
     return statistics.median(latencies), statistics.median(cpu)
 
