@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -177,8 +176,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_model_build_planar)
 
     for name in COMMAND_MODULES:
-        if importlib.util.find_spec(name) is None:
-            continue
         module = importlib.import_module(name)
         if hasattr(module, "add_commands"):
             module.add_commands(sub)

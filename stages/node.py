@@ -150,6 +150,8 @@ class Node:
             self.close()
 
     def close(self) -> None:
+        if self.dropped:
+            log(self.spec.node, f"dropped {self.dropped} queued messages (queue_policy drop-oldest)")
         for token in self._tokens:
             token.undeclare()
         self._tokens.clear()
