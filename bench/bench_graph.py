@@ -63,7 +63,7 @@ def in_process(images: list[Path], rounds: int) -> tuple[float, float]:
     return statistics.median(latencies), statistics.median(cpu)
 
 
-def graph_run(images_dir: Path, window: int, extractors: int, cv_threads: int) -> dict:
+def graph_run(images_dir: Path, window: int, extractors: int, cv_threads: int, workers: int = 2) -> dict:
     """One ``moped launch`` over the frames in ``images_dir``; latency from the results, throughput from
     their arrival times."""
     flow = yaml.safe_load((ROOT / "dataflow.yaml").read_text())
@@ -73,6 +73,8 @@ def graph_run(images_dir: Path, window: int, extractors: int, cv_threads: int) -
             node["queue_size"] = window
         if node["id"] == "extraction":
             node["replicas"] = extractors
+        if node["id"] in ("coarse", "fine"):
+            node["replicas"] = workers
     with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
         yaml.safe_dump(flow, f)
     cmd = [sys.executable, "-m", "launcher.cli", "launch", f.name, "--listen", "tcp/127.0.0.1:0", "--json",
@@ -107,6 +109,10 @@ def run(rounds: int) -> str:
                                                    ("pipelined, 2 extraction replicas", 4, 2, 1)]:
             progress(f"graph: {label}")
             runs[label] = graph_run(frames, window, extractors, threads)
+        scaling = {}
+        for workers in (1, 2, 4):
+            progress(f"graph: {workers} coarse and fine workers, one frame at a time")
+            scaling[workers] = graph_run(frames, 1, 1, cores, workers)
     fastest_single = runs["one frame at a time, OpenCV threads on every core"]
     one = runs["one frame at a time"]
     best = max(r["fps"] for k, r in runs.items() if k.startswith("pipelined"))
@@ -127,6 +133,12 @@ def run(rounds: int) -> str:
         f"**{best / one['fps']:.2f}x** (target >= 1.3x); against one at a time with OpenCV threads on every "
         f"core: {best / fastest_single['fps']:.2f}x",
         f"- pipelined throughput / CPU bound: **{best / bound:.2f}** (target >= 0.8)",
+        "",
+        "Workers (the paper's Fig. 9, through the graph): one frame at a time, N coarse and N fine workers.",
+        "",
+        "| workers | median latency ms | frames per second |",
+        "|---|---|---|",
+        *[f"| {w} | {r['latency_ms']:.0f} | {r['fps']:.2f} |" for w, r in scaling.items()],
         "",
     ]
     RESULTS.mkdir(parents=True, exist_ok=True)
