@@ -15,7 +15,6 @@ import platform
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import cv2
 
@@ -25,10 +24,8 @@ from common.features import extract_features, read_image, to_gray
 from common.matching import MatchIndex, match_features
 from common.models import load_database
 from common.pipeline import STEPS, Detector
+from bench.data import EXAMPLE, RESULTS, run_on_real_data
 
-ROOT = Path(__file__).resolve().parents[1]
-EXAMPLE = ROOT.parent / "shared" / "moped-example"
-RESULTS = ROOT / "bench" / "results"
 ORIGINAL_2_THREADS_S = 2.2  # the original C++ library on this kind of machine (data README)
 
 
@@ -137,11 +134,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    if not (EXAMPLE / "models").is_dir():
-        print(f"bench: the real MOPED data is not at {EXAMPLE}; nothing to measure", file=sys.stderr)
-        return 1
-    print(run(args.repeats))
-    return 0
+    return run_on_real_data(run, args.repeats)
 
 
 if __name__ == "__main__":

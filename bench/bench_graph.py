@@ -28,10 +28,8 @@ from common.config import DetectorConfig
 from common.features import read_image
 from common.models import load_database
 from common.pipeline import Detector
+from bench.data import EXAMPLE, RESULTS, ROOT, run_on_real_data
 
-ROOT = Path(__file__).resolve().parents[1]
-EXAMPLE = ROOT.parent / "shared" / "moped-example"
-RESULTS = ROOT / "bench" / "results"
 
 
 def progress(text: str) -> None:
@@ -150,11 +148,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=3, help="times each real frame is sent")
     args = parser.parse_args()
-    if not (EXAMPLE / "models").is_dir():
-        print(f"bench: the real MOPED data is not at {EXAMPLE}; nothing to measure", file=sys.stderr)
-        return 1
-    print(run(args.rounds))
-    return 0
+    return run_on_real_data(run, args.rounds)
 
 
 if __name__ == "__main__":

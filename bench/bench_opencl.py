@@ -16,7 +16,6 @@ import platform
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -27,10 +26,8 @@ from common.features import extract_features, read_image, to_gray
 from common.matching import MatchIndex, match_features
 from common.models import Model, ModelDatabase, load_database
 from common.opencl_matching import choose_device
+from bench.data import EXAMPLE, RESULTS
 
-ROOT = Path(__file__).resolve().parents[1]
-EXAMPLE = ROOT.parent / "shared" / "moped-example"
-RESULTS = ROOT / "bench" / "results"
 MODES = ("moped", "posesec", "brute", "opencl")
 LABELS = {"moped": "FLANN moped (k=4)", "posesec": "FLANN posesec", "brute": "numpy brute", "opencl": "OpenCL"}
 

@@ -16,7 +16,6 @@ import statistics
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -28,11 +27,10 @@ from common.pipeline import Detector
 
 from .detectors import BinaryDetector, single_pass
 from .metrics import Score, score
+from .data import EXAMPLE, ROOT
 from .scenes import (ZOOM_CARD_WIDTH, camera_for, card_database, card_face, movie_frame, movie_table, render,
                      rotation_cards, zoom_cards)
 
-ROOT = Path(__file__).resolve().parents[1]
-EXAMPLE = ROOT.parent / "shared" / "moped-example"
 RESOLUTIONS = [(1400, 1050), (1000, 750), (700, 525), (500, 375), (350, 262)]
 # Rotation piles hold many slivers of mostly hidden cards whose poses are poorly constrained: stricter
 # final checks than the defaults (tuned on the real frames) keep those out. Other benchmarks use defaults.

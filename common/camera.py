@@ -11,7 +11,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
+from .config import read_yaml
 
 
 class CameraError(ValueError):
@@ -65,12 +65,7 @@ def parse_intrinsics(text: str) -> Camera:
 def load_camera(path: str | Path) -> Camera:
     """Read a ROS camera_info YAML file (``camera_matrix``, optional ``distortion_coefficients``)."""
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise CameraError(f"camera file {path}: {exc.strerror or exc}") from None
-    except yaml.YAMLError as exc:
-        raise CameraError(f"camera file {path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    doc = read_yaml(path, CameraError, f"camera file {path}")
     if not isinstance(doc, dict):
         raise CameraError(f"camera file {path}: expected a camera_info mapping")
     matrix = doc.get("camera_matrix")

@@ -149,6 +149,17 @@ def _coerce(kind: type, value: Any, name: str) -> Any:
         raise ConfigError(f"configuration key '{name}' expects {kind.__name__}, got {value!r}") from None
 
 
+def read_yaml(path, error: type[Exception], label: str):
+    """A YAML file's document (safe loader), or ``error`` with one line: ``label``, then the fault."""
+    import yaml
+    try:
+        return yaml.safe_load(open(path).read())
+    except OSError as exc:
+        raise error(f"{label}: {exc.strerror or exc}") from None
+    except yaml.YAMLError as exc:
+        raise error(f"{label}: not valid YAML ({str(exc).splitlines()[0]})") from None
+
+
 def parse_set_options(items: list[str]) -> dict[str, str]:
     """``["matching.k=30", ...]`` from ``--set`` into ``{"matching.k": "30"}``."""
     out = {}

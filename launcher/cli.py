@@ -6,6 +6,7 @@ import importlib
 import json
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from common.camera import Camera, CameraError, load_camera, parse_intrinsics
 from common.config import ConfigError, DetectorConfig, MATCHER_MODES, parse_set_options
@@ -19,7 +20,7 @@ from common.pipeline import Detection, Detector
 COMMAND_MODULES = ("launcher.graph", "launcher.recording", "launcher.model_tools", "bench.cli")
 
 
-def fail(message: str) -> "NoReturn":  # noqa: F821
+def fail(message: str) -> NoReturn:
     print(f"moped: error: {message}", file=sys.stderr)
     raise SystemExit(2)
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
+from common.config import read_yaml
 
 # stage -> (its inputs as {name: producing stage/output}, its outputs)
 STAGES: dict[str, tuple[dict[str, str], list[str]]] = {
@@ -168,10 +168,4 @@ def _check_graph(nodes: list[NodeDef], name: str) -> None:
 
 def load_dataflow(path: str | Path) -> Dataflow:
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise DataflowError(f"{path}: {exc.strerror or exc}") from None
-    except yaml.YAMLError as exc:
-        raise DataflowError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    return parse_dataflow(doc, str(path), path.parent)
+    return parse_dataflow(read_yaml(path, DataflowError, str(path)), str(path), path.parent)

@@ -4,7 +4,6 @@ The graph must give the same detections as the in-process pipeline (same functio
 worker attached at run time, survive garbage on a topic, and leave no process behind on Ctrl-C.
 """
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -13,7 +12,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 import zenoh
 
 from common.camera import load_camera

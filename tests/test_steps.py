@@ -1,6 +1,4 @@
 """Unit tests of each step on inputs with known answers (no real data needed)."""
-import dataclasses
-
 import numpy as np
 import pytest
 
