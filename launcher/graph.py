@@ -61,6 +61,7 @@ class Graph:
         self.endpoint = free_endpoint(flow.listen)
         self.topics = Topics(flow.prefix)
         self.processes: list[tuple[str, subprocess.Popen]] = []
+        self.worker_nodes = {n.id for n in flow.nodes if n.stage in ("coarse", "fine")}
         self.session = None
         self._alive: set[str] = set()
         self._lock = threading.Lock()
@@ -159,10 +160,15 @@ class Graph:
         previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             sink = self.start()
+            workers_gone: set[str] = set()
             while not stop.is_set() and sink.poll() is None:
                 for name, proc in self.processes:
-                    if proc.poll() not in (None, 0):
+                    if proc.poll() in (None, 0) or name in workers_gone:
+                        continue
+                    if name.split(".")[0] not in self.worker_nodes:
                         raise RuntimeError(f"stage {name} exited with code {proc.returncode}")
+                    workers_gone.add(name)  # its clusters go to the other workers (stages.node.WorkerPool)
+                    log(f"worker {name} exited with code {proc.returncode}")
                 stop.wait(0.1)
             return 0
         finally:

@@ -28,7 +28,7 @@ import zenoh
 
 from common.camera import Camera
 from common.config import DetectorConfig
-from common.messages import MessageError, Plan, Work, decode, encode
+from common.messages import ClusterData, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode, encode
 from common.scheduler import assign_clusters
 from common.topics import Topics
 
@@ -84,6 +84,7 @@ class Node:
         self.inbox: queue.Queue = queue.Queue(maxsize=max(1, spec.queue_size) * INBOX_MESSAGES_PER_FRAME)
         self.dropped = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publish_lock = threading.Lock()
         self._subscribers: list = []
         self._tokens: list = []
         self._stop = threading.Event()
@@ -120,10 +121,13 @@ class Node:
         self._tokens.append(self.session.liveliness().declare_token(key or self.topics.alive(self.spec.node)))
 
     def put(self, key: str, message) -> None:
-        if key not in self._publishers:
-            self._publishers[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
-        self._publishers[key].put(encode(message))
+        """Publish ``message`` on ``key`` (from any thread), blocking rather than dropping when congested."""
+        with self._publish_lock:
+            if key not in self._publishers:
+                self._publishers[key] = self.session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            publisher = self._publishers[key]
+        publisher.put(encode(message))
 
     @property
     def running(self) -> bool:
@@ -160,22 +164,60 @@ class Node:
 
 class WorkerPool:
     """The live RANSAC/LM workers of one pass, from their liveliness tokens, and the dispatch of a frame's
-    clusters to them with best-fit decreasing (common.scheduler)."""
+    clusters to them with best-fit decreasing (common.scheduler).
+
+    Work sent and not yet answered is remembered; when a worker's token disappears (it died, or its link
+    did), its unanswered clusters are dispatched again to the workers still live. Each cluster's RANSAC is
+    seeded by the cluster alone, so the frame's result is the same as if nothing had happened.
+    """
 
     def __init__(self, node: Node, pass_name: str):
         self.node, self.pass_name = node, pass_name
         self.live: set[str] = set()
+        self.outstanding: dict[tuple, Work] = {}  # (frame id, worker, cluster ids) -> the work sent
         self._lock = threading.Lock()
+        self._results = node.session.declare_subscriber(node.topics.hypotheses(pass_name), self._on_result)
         self._sub = node.session.liveliness().declare_subscriber(
             node.topics.workers_alive(pass_name), self._on_token, history=True)
+
+    def _on_result(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), str(sample.key_expr), Hypotheses)
+        except MessageError:
+            return  # the collector that consumes these logs it
+        with self._lock:
+            self.outstanding.pop((msg.frame_id, msg.worker, tuple(msg.cluster_ids)), None)
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         worker = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.live.add(worker)
-            else:
-                self.live.discard(worker)
+                return
+            self.live.discard(worker)
+            orphaned = [self.outstanding.pop(key) for key in list(self.outstanding) if key[1] == worker]
+        if orphaned:  # not on zenoh's delivery thread: waiting for a live worker must not block it
+            threading.Thread(target=self._reassign, args=(worker, orphaned), daemon=True).start()
+
+    def _reassign(self, gone: str, orphaned: list) -> None:
+        for work in orphaned:
+            workers = self.workers()
+            if not workers:
+                log(self.node.spec.node, f"frame {work.frame_id}: worker {gone} left and no {self.pass_name} "
+                                         f"worker is live: {len(work.clusters)} clusters wait")
+                return
+            plan = assign_clusters([len(c.idx) for c in work.clusters], workers)
+            log(self.node.spec.node, f"frame {work.frame_id}: worker {gone} left; {len(work.clusters)} "
+                                     f"{self.pass_name} clusters reassigned to {', '.join(w for w in plan if plan[w])}")
+            for worker, idx in plan.items():
+                if idx:
+                    self._send(Work(work.frame_id, work.pass_name, work.pass_index, worker, work.K, work.ransac,
+                                    work.seed, [work.clusters[i] for i in idx], work.stamps))
+
+    def _send(self, work: Work) -> None:
+        with self._lock:
+            self.outstanding[(work.frame_id, work.worker, tuple(c.id for c in work.clusters))] = work
+        self.node.put(self.node.topics.work(self.pass_name, work.worker), work)
 
     def workers(self, wait_s: float = 30.0) -> list[str]:
         """The live workers, waiting up to ``wait_s`` for a first one."""
@@ -190,7 +232,6 @@ class WorkerPool:
     def dispatch(self, frame_id: int, clusters: list, K, ransac: dict, seed: int, pass_index: int,
                  timings_ms: dict, stamps: dict) -> None:
         """Publish the frame's plan (so the collector knows what to wait for), then each worker's work."""
-        from common.messages import ClusterData
         workers = self.workers() if clusters else []
         if clusters and not workers:
             raise RuntimeError(f"frame {frame_id}: no live {self.pass_name} worker")
@@ -200,12 +241,10 @@ class WorkerPool:
                     sent_at=time.time())
         self.node.put(self.node.topics.plan(self.pass_name), plan)
         for worker, idx in assignment.items():
-            if not idx:
-                continue
-            data = [ClusterData(clusters[i].id, clusters[i].model, clusters[i].idx, clusters[i].xy, clusters[i].xyz)
-                    for i in idx]
-            self.node.put(self.node.topics.work(self.pass_name, worker),
-                          Work(frame_id, self.pass_name, pass_index, worker, K, ransac, seed, data, stamps))
+            if idx:
+                data = [ClusterData(clusters[i].id, clusters[i].model, clusters[i].idx, clusters[i].xy,
+                                    clusters[i].xyz) for i in idx]
+                self._send(Work(frame_id, self.pass_name, pass_index, worker, K, ransac, seed, data, stamps))
 
 
 def stage_main(run) -> None:
@@ -223,7 +262,6 @@ class PassCollector:
     ``add`` returns the frame's complete state once nothing is missing (messages may come in any order)."""
 
     def __init__(self, node: Node, pass_name: str):
-        from common.messages import Hypotheses, MatchesMsg
         self.frames: dict[int, dict] = {}
         self._kinds = {MatchesMsg: "matches", Plan: "plan", Hypotheses: "results"}
         node.subscribe(node.topics.matches, MatchesMsg)
