@@ -5,7 +5,8 @@
 Measures: latency per frame in process and through the graph (one frame at a time, OpenCV threads on every
 core), throughput one frame at a time and pipelined (4 frames in flight; 1 or 2 extraction replicas) with
 the same stage settings (one OpenCV thread per stage), and the CPU bound
-(cores / single-threaded CPU seconds of one frame, summed over the steps). Writes bench/results/graph.md.
+(cores / single-threaded CPU seconds of one frame, summed over the steps). Writes bench/results/graph.md
+and graph.png.
 """
 from __future__ import annotations
 
@@ -141,7 +142,32 @@ def run(rounds: int) -> str:
     ]
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "graph.md").write_text("\n".join(lines))
+    plot(latency_in, runs, bound, scaling)
     return "\n".join(lines)
+
+
+def plot(latency_in: float, runs: dict, bound: float, scaling: dict) -> None:
+    """bench/results/graph.png: throughput of each run against the CPU bound, and latency per worker count."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        progress("matplotlib not installed: no plot (pip install -e '.[bench]')")
+        return
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4))
+    names = ["in process", *[k.replace(", ", "\n") for k in runs]]
+    a.barh(names, [1000 / latency_in, *[r["fps"] for r in runs.values()]], color="tab:blue")
+    a.axvline(bound, color="tab:red", ls="--", label="CPU bound")
+    a.set_xlabel("frames per second")
+    a.legend()
+    a.set_title("throughput")
+    b.plot(list(scaling), [r["latency_ms"] for r in scaling.values()], "o-")
+    b.set_xlabel("coarse and fine workers")
+    b.set_ylabel("median latency ms")
+    b.set_title("one frame at a time (Fig. 9)")
+    fig.tight_layout()
+    fig.savefig(RESULTS / "graph.png", dpi=100)
 
 
 def main() -> int:
