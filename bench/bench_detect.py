@@ -13,7 +13,6 @@ import collections
 import os
 import platform
 import statistics
-import sys
 import time
 
 import cv2
@@ -24,13 +23,9 @@ from common.features import extract_features, read_image, to_gray
 from common.matching import MatchIndex, match_features
 from common.models import load_database
 from common.pipeline import STEPS, Detector
-from bench.data import EXAMPLE, RESULTS, run_on_real_data
+from bench.data import EXAMPLE, RESULTS, run_on_real_data, progress, pyplot
 
 ORIGINAL_2_THREADS_S = 2.2  # the original C++ library on this kind of machine (data README)
-
-
-def progress(text: str) -> None:
-    print(f"[bench] {text}", file=sys.stderr, flush=True)
 
 
 def median(values) -> float:
@@ -108,12 +103,8 @@ def run(repeats: int) -> str:
 
 
 def plot(steps, sift_ms, modes) -> None:
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        progress("matplotlib not installed: no plot (pip install -e '.[bench]')")
+    plt = pyplot()
+    if plt is None:
         return
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     names = list(STEPS)

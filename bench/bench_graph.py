@@ -29,12 +29,8 @@ from common.config import DetectorConfig
 from common.features import read_image
 from common.models import load_database
 from common.pipeline import Detector
-from bench.data import EXAMPLE, RESULTS, ROOT, run_on_real_data
+from bench.data import EXAMPLE, RESULTS, ROOT, run_on_real_data, progress, pyplot
 
-
-
-def progress(text: str) -> None:
-    print(f"[bench] {text}", file=sys.stderr, flush=True)
 
 
 def in_process(images: list[Path], rounds: int) -> tuple[float, float]:
@@ -148,12 +144,8 @@ def run(rounds: int) -> str:
 
 def plot(latency_in: float, runs: dict, bound: float, scaling: dict) -> None:
     """bench/results/graph.png: throughput of each run against the CPU bound, and latency per worker count."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        progress("matplotlib not installed: no plot (pip install -e '.[bench]')")
+    plt = pyplot()
+    if plt is None:
         return
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4))
     names = ["in process", *[k.replace(", ", "\n") for k in runs]]

@@ -26,14 +26,10 @@ from common.features import extract_features, read_image, to_gray
 from common.matching import MatchIndex, match_features
 from common.models import Model, ModelDatabase, load_database
 from common.opencl_matching import choose_device
-from bench.data import EXAMPLE, RESULTS
+from bench.data import EXAMPLE, RESULTS, progress, pyplot
 
 MODES = ("moped", "posesec", "brute", "opencl")
 LABELS = {"moped": "FLANN moped (k=4)", "posesec": "FLANN posesec", "brute": "numpy brute", "opencl": "OpenCL"}
-
-
-def progress(text: str) -> None:
-    print(f"[bench] {text}", file=sys.stderr, flush=True)
 
 
 def replicated(db: ModelDatabase, n: int, seed: int = 0) -> ModelDatabase:
@@ -182,12 +178,8 @@ def run(quick: bool, repeats: int) -> str:
 
 
 def plot(results: dict) -> None:
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        progress("matplotlib not installed: no plot (pip install -e '.[bench]')")
+    plt = pyplot()
+    if plt is None:
         return
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     features = [nf for nf, _ in results.values()]

@@ -1,4 +1,5 @@
-"""Where the benchmarks find the real MOPED data (beside the clone, never copied in) and put results."""
+"""What the benchmarks share: where the real MOPED data is (beside the clone, never copied in), where
+results go, progress lines and plotting."""
 import sys
 from pathlib import Path
 
@@ -14,3 +15,19 @@ def run_on_real_data(run, *args) -> int:
         return 1
     print(run(*args))
     return 0
+
+
+def progress(text: str) -> None:
+    print(f"[bench] {text}", file=sys.stderr, flush=True)
+
+
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend, or None (said on stderr) when it is not installed."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        progress("matplotlib not installed: no plot (pip install -e '.[bench]')")
+        return None
+    return plt
