@@ -12,6 +12,7 @@ nodes:
     outputs: [frames]
     queue_size: 4                # frames in flight; file inputs wait, a live camera drops
     queue_policy: backpressure
+    timeout_s: 60                # a frame with no result this long is reported dropped
   - id: extraction
     replicas: 1
     inputs: {frames: source/frames}
@@ -25,6 +26,7 @@ nodes:
     outputs: [clusters]
   - id: coarse
     replicas: 2                  # RANSAC/LM workers of the coarse pass; `moped worker` attaches more
+    timeout_s: 10                # a worker's clusters unanswered this long go to the other workers
     inputs: {clusters: clustering/clusters}
     outputs: [hypotheses]
   - id: merging
@@ -32,6 +34,7 @@ nodes:
     outputs: [clusters]
   - id: fine
     replicas: 1
+    timeout_s: 10
     inputs: {clusters: merging/clusters}
     outputs: [hypotheses]
   - id: filtering

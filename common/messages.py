@@ -164,9 +164,29 @@ class FrameDropped:
     stamps: dict = field(default_factory=dict)
 
 
+@dataclass
+class StageRestarted:
+    """The launcher restarted ``node`` (a ``stage`` process) after it exited with ``reason``; it is live
+    again. The source sends its frames in flight once more (they may have been lost in the dead process)."""
+    node: str
+    stage: str
+    reason: str
+    restart: int
+    frame_id: int = -1
+    stamps: dict = field(default_factory=dict)
+
+
+@dataclass
+class SinkProgress:
+    """The sink has printed every frame before ``next_frame``: a restarted sink resumes there."""
+    next_frame: int
+    frame_id: int = -1
+    stamps: dict = field(default_factory=dict)
+
+
 MESSAGE_TYPES = {cls.__name__: cls for cls in (Frame, FeaturesMsg, MatchesMsg, Plan, ClusterData, Work,
                                                HypothesisData, Hypotheses, DetectionData, Detections,
-                                               EndOfStream, FrameDropped)}
+                                               EndOfStream, FrameDropped, StageRestarted, SinkProgress)}
 _NESTED = {("Work", "clusters"): ClusterData, ("Hypotheses", "results"): HypothesisData,
            ("Detections", "objects"): DetectionData}
 

@@ -11,6 +11,8 @@
 | ``detections`` | Detections | filtering -> sink |
 | ``control/end`` | EndOfStream | source -> sink |
 | ``control/dropped`` | FrameDropped (frame id, stage, reason) | any stage -> source, sink |
+| ``control/restarted`` | StageRestarted (node, exit reason) | launcher -> source |
+| ``control/printed`` | SinkProgress (next frame to print) | sink -> launcher |
 | ``alive/<node>``, ``alive/worker/<pass>/<id>`` | liveliness tokens | every process |
 """
 from __future__ import annotations
@@ -57,6 +59,14 @@ class Topics:
     @property
     def dropped(self) -> str:
         return self._k("control", "dropped")
+
+    @property
+    def restarted(self) -> str:
+        return self._k("control", "restarted")
+
+    @property
+    def printed(self) -> str:
+        return self._k("control", "printed")
 
     def alive(self, node: str) -> str:
         return self._k("alive", node)

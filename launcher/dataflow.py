@@ -30,7 +30,10 @@ SCALABLE = {"extraction", "matching", "coarse", "fine"}
 QUEUE_POLICIES = ("backpressure", "drop-oldest")
 TOP_KEYS = {"zenoh", "models", "camera", "config", "nodes"}
 ZENOH_KEYS = {"listen", "prefix"}
-NODE_KEYS = {"id", "stage", "replicas", "inputs", "outputs", "queue_size", "queue_policy"}
+NODE_KEYS = {"id", "stage", "replicas", "inputs", "outputs", "queue_size", "queue_policy", "timeout_s"}
+# what a node's timeout_s bounds: the source gives up a frame with no result, a scheduler gives a worker's
+# unanswered clusters to other workers
+TIMEOUTS = {"source": 60.0, "coarse": 10.0, "fine": 10.0}
 
 
 class DataflowError(ValueError):
@@ -46,6 +49,7 @@ class NodeDef:
     outputs: list = field(default_factory=list)
     queue_size: int = 8
     queue_policy: str = "backpressure"
+    timeout_s: float | None = None
 
 
 @dataclass
@@ -59,6 +63,11 @@ class Dataflow:
 
     def node(self, stage: str) -> NodeDef:
         return next(n for n in self.nodes if n.stage == stage)
+
+    def timeout_s(self, stage: str) -> float:
+        """The node's ``timeout_s``, or the default for its stage."""
+        value = self.node(stage).timeout_s
+        return TIMEOUTS[stage] if value is None else float(value)
 
 
 def _unknown(keys, allowed, where: str) -> None:
@@ -101,7 +110,7 @@ def _parse_node(raw, where: str) -> NodeDef:
     node = NodeDef(id=str(raw["id"]), stage=str(raw.get("stage", raw["id"])),
                    replicas=raw.get("replicas", 1), inputs=raw.get("inputs") or {},
                    outputs=raw.get("outputs") or [], queue_size=raw.get("queue_size", 8),
-                   queue_policy=raw.get("queue_policy", "backpressure"))
+                   queue_policy=raw.get("queue_policy", "backpressure"), timeout_s=raw.get("timeout_s"))
     if node.stage not in STAGES:
         raise DataflowError(f"{where}: unknown stage '{node.stage}' (one of {', '.join(STAGES)})")
     if not isinstance(node.replicas, int) or node.replicas < 1:
@@ -112,6 +121,9 @@ def _parse_node(raw, where: str) -> NodeDef:
         raise DataflowError(f"{where}: 'queue_size' must be a positive integer")
     if node.queue_policy not in QUEUE_POLICIES:
         raise DataflowError(f"{where}: 'queue_policy' must be one of {', '.join(QUEUE_POLICIES)}")
+    if node.timeout_s is not None and (node.stage not in TIMEOUTS or isinstance(node.timeout_s, bool)
+                                       or not isinstance(node.timeout_s, (int, float)) or node.timeout_s <= 0):
+        raise DataflowError(f"{where}: 'timeout_s' must be a positive number, for {', '.join(TIMEOUTS)} only")
     if not isinstance(node.inputs, dict) or not isinstance(node.outputs, list):
         raise DataflowError(f"{where}: 'inputs' must be a mapping and 'outputs' a list")
     return node

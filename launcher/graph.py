@@ -5,6 +5,12 @@ The launcher opens the one listening zenoh router (``zenoh.listen`` of dataflow.
 default); every stage process connects to it as a client (multicast scouting off). It waits for every
 process's liveliness token, then starts the source; results are printed by the sink in frame order.
 End of input, Ctrl-C or SIGTERM stop every process (SIGTERM, then SIGKILL after a grace period).
+
+A stage process that dies is restarted (``Supervisor``), after a back-off that doubles with each restart
+within a minute. Once it is live again the launcher says so on ``control/restarted``: the source then
+sends its frames in flight again, or reports them dropped. A restarted source skips the frames already
+finished; a restarted sink resumes after the last frame printed, given the results it missed, which the
+launcher keeps until the sink has printed them.
 """
 from __future__ import annotations
 
@@ -23,6 +29,7 @@ import zenoh
 
 from common.camera import Camera
 from common.config import ConfigError, DetectorConfig, parse_set_options
+from common.messages import MessageError, SinkProgress, StageRestarted, decode, encode
 from common.topics import Topics
 from launcher.dataflow import Dataflow, DataflowError, load_dataflow
 from stages.node import NodeSpec, session_config
@@ -54,28 +61,36 @@ class Graph:
     """The processes of one dataflow run, started from a validated Dataflow."""
 
     def __init__(self, flow: Dataflow, models: str, camera: Camera, config: dict, source: str,
-                 as_json: bool = False, frames: int = 0, cv_threads: int = 1, record: str | None = None):
+                 as_json: bool = False, frames: int = 0, cv_threads: int = 1, record: str | None = None,
+                 live_fps: float = 0.0):
         self.flow, self.models, self.camera, self.config = flow, models, camera, config
         self.source, self.as_json, self.frames, self.cv_threads = source, as_json, frames, cv_threads
-        self.record, self.recording = record, None
+        self.record, self.recording, self.live_fps = record, None, live_fps
         self.endpoint = free_endpoint(flow.listen)
         self.topics = Topics(flow.prefix)
-        self.processes: list[tuple[str, subprocess.Popen]] = []
-        self.worker_nodes = {n.id for n in flow.nodes if n.stage in ("coarse", "fine")}
+        self.processes: dict[str, subprocess.Popen] = {}
+        self.specs: dict[str, NodeSpec] = {}
         self.session = None
+        self.progress = FrameProgress(self.topics)
         self._alive: set[str] = set()
         self._lock = threading.Lock()
 
     def spec(self, node_id: str, stage: str, replica: int, queue_size: int, policy: str, **options) -> NodeSpec:
         replicas = {n.stage: n.replicas for n in self.flow.nodes}
+        deadlines = {p: self.flow.timeout_s(p) for p in ("coarse", "fine")}
         return NodeSpec(node_id, stage, self.endpoint, self.flow.prefix, replica, replicas, queue_size, policy,
-                        self.config, self.models, self.camera.to_dict(), {"cv_threads": self.cv_threads, **options})
+                        self.config, self.models, self.camera.to_dict(),
+                        {"cv_threads": self.cv_threads, "deadlines": deadlines, **options})
 
     def spawn(self, spec: NodeSpec) -> subprocess.Popen:
         cmd = [sys.executable, "-m", STAGE_MODULES[spec.stage], "--spec", json.dumps(dataclasses.asdict(spec))]
         proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True)
-        self.processes.append((spec.node, proc))
+        self.processes[spec.node], self.specs[spec.node] = proc, spec
         return proc
+
+    def is_alive(self, node: str) -> bool:
+        with self._lock:
+            return node in self._alive
 
     def _on_token(self, sample) -> None:
         node = str(sample.key_expr)[len(self.topics.alive("")):]
@@ -89,7 +104,7 @@ class Graph:
                 missing = sorted(set(nodes) - self._alive)
             if not missing:
                 return
-            for name, proc in self.processes:
+            for name, proc in self.processes.items():
                 if proc.poll() is not None:
                     raise RuntimeError(f"stage {name} exited with code {proc.returncode} while starting")
             if time.time() > deadline:
@@ -105,6 +120,7 @@ class Graph:
                                f"(another graph running? use --listen tcp/127.0.0.1:0)") from None
         self._tokens = self.session.liveliness().declare_subscriber(self.topics.all_alive(), self._on_token,
                                                                     history=True)
+        self.progress.follow(self.session)
         log(f"graph listening on {self.endpoint} (attach workers with: moped worker --connect {self.endpoint})")
         if self.record:
             from launcher.recording import models_by_name, start_recording
@@ -126,16 +142,17 @@ class Graph:
             return sink
         src = self.flow.node("source")
         self.spawn(self.spec(src.id, "source", 0, src.queue_size, src.queue_policy, source=self.source,
-                             frames=self.frames))
+                             frames=self.frames, live_fps=self.live_fps,
+                             frame_timeout_s=self.flow.timeout_s("source")))
         return sink
 
     def stop(self, grace: float = 5.0) -> None:
         """SIGTERM every process, SIGKILL what is left after ``grace`` seconds, close the router."""
-        for _, proc in self.processes:
+        for proc in self.processes.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
         deadline = time.time() + grace
-        for name, proc in self.processes:
+        for name, proc in self.processes.items():
             try:
                 proc.wait(max(0.1, deadline - time.time()))
             except subprocess.TimeoutExpired:
@@ -159,22 +176,137 @@ class Graph:
         stop = threading.Event()
         previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
-            sink = self.start()
-            workers_gone: set[str] = set()
-            while not stop.is_set() and sink.poll() is None:
-                for name, proc in self.processes:
-                    if proc.poll() in (None, 0) or name in workers_gone:
-                        continue
-                    if name.split(".")[0] not in self.worker_nodes:
-                        raise RuntimeError(f"stage {name} exited with code {proc.returncode}")
-                    workers_gone.add(name)  # its clusters go to the other workers (stages.node.WorkerPool)
-                    log(f"worker {name} exited with code {proc.returncode}")
+            self.start()
+            supervisor = Supervisor(self)
+            while not stop.is_set() and not supervisor.finished():
+                supervisor.step()
                 stop.wait(0.1)
             return 0
         finally:
             self.stop()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+
+
+class FrameProgress:
+    """What the launcher sees of the frames (on its router session): which are finished, how far the sink
+    has printed, and the results the sink has not printed yet (to give a restarted sink)."""
+
+    def __init__(self, topics: Topics):
+        self.topics = topics
+        self.done: set[int] = set()
+        self.printed = 0
+        self.unprinted: dict[int, tuple[str, bytes]] = {}  # frame id -> (key, payload), for a restarted sink
+        self.end: tuple[str, bytes] | None = None
+        self._lock = threading.Lock()
+
+    def follow(self, session: zenoh.Session) -> None:
+        self._subs = [session.declare_subscriber(key, self._on_sample)
+                      for key in (self.topics.detections, self.topics.dropped, self.topics.end, self.topics.printed)]
+
+    def _on_sample(self, sample) -> None:
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        try:
+            msg = decode(payload, key)
+        except MessageError:
+            return  # the stages that consume these log it
+        with self._lock:
+            if isinstance(msg, SinkProgress):
+                self.printed = max(self.printed, msg.next_frame)
+                for frame_id in [f for f in self.unprinted if f < self.printed]:
+                    del self.unprinted[frame_id]
+            elif key == self.topics.end:
+                self.end = (key, payload)
+            elif msg.frame_id >= self.printed:
+                self.done.add(msg.frame_id)
+                self.unprinted.setdefault(msg.frame_id, (key, payload))
+            else:
+                self.done.add(msg.frame_id)
+
+    def source_resume(self, window: int) -> dict:
+        """Where a restarted source takes over: the frames finished, and the first id a live source uses."""
+        with self._lock:
+            return {"done": sorted(self.done), "next": max(self.done, default=-1) + 1 + window}
+
+    def replay_to_sink(self, session: zenoh.Session) -> int:
+        """Publish again the results the sink has not printed (and the end of stream); how many."""
+        with self._lock:
+            pending = [self.unprinted[f] for f in sorted(self.unprinted)] + ([self.end] if self.end else [])
+        for key, payload in pending:
+            session.put(key, payload)
+        return len(pending)
+
+
+class Supervisor:
+    """Watches the stage processes of a running Graph and restarts any that dies, with back-off.
+
+    The n-th restart of a node within ``WINDOW_S`` waits ``BACKOFF_S * 2**(n-1)`` (at most ``MAX_WAIT_S``);
+    a node that dies ``MAX_RESTARTS`` times within ``WINDOW_S`` stops the graph. The graph is finished when
+    the sink exits by itself, done."""
+
+    BACKOFF_S, MAX_WAIT_S, WINDOW_S, MAX_RESTARTS = 0.5, 8.0, 60.0, 5
+
+    def __init__(self, graph: Graph):
+        self.graph = graph
+        self.deaths: dict[str, list[float]] = {}
+        self.due: dict[str, tuple[float, str]] = {}        # node -> (restart time, exit reason)
+        self.starting: dict[str, tuple[str, int]] = {}     # node -> (exit reason, restart number), until live
+        self.sink = next(n for n, spec in graph.specs.items() if spec.stage == "sink")
+        self.source_done = False
+
+    def finished(self) -> bool:
+        return self.graph.processes[self.sink].poll() == 0 and self.sink not in self.due
+
+    def step(self) -> None:
+        now = time.time()
+        for name, proc in list(self.graph.processes.items()):
+            code = proc.poll()
+            if code is None or name in self.due:
+                continue
+            spec = self.graph.specs[name]
+            if code == 0 and spec.stage in ("source", "sink"):
+                self.source_done |= spec.stage == "source"
+                continue
+            self._died(name, code, now)
+        for name, (when, reason) in list(self.due.items()):
+            if now >= when:
+                del self.due[name]
+                self._restart(name, reason)
+        for name, (reason, n) in list(self.starting.items()):
+            if self.graph.is_alive(name):
+                del self.starting[name]
+                self._announce(name, reason, n)
+
+    def _died(self, name: str, code: int, now: float) -> None:
+        reason = f"signal {-code}" if code < 0 else f"exit code {code}"
+        self.starting.pop(name, None)
+        deaths = [t for t in self.deaths.get(name, []) if now - t < self.WINDOW_S] + [now]
+        self.deaths[name] = deaths
+        if len(deaths) >= self.MAX_RESTARTS:
+            raise RuntimeError(f"stage {name} died {len(deaths)} times in {self.WINDOW_S:g} s ({reason}); "
+                               f"giving up")
+        wait = min(self.BACKOFF_S * 2 ** (len(deaths) - 1), self.MAX_WAIT_S)
+        log(f"stage {name} died ({reason}); restart {len(deaths)} in {wait:g} s")
+        self.due[name] = (now + wait, reason)
+
+    def _restart(self, name: str, reason: str) -> None:
+        spec = self.graph.specs[name]
+        options = dict(spec.options)
+        if spec.stage == "source":
+            options["resume"] = self.graph.progress.source_resume(spec.queue_size)
+        elif spec.stage == "sink":
+            options["resume_next"] = self.graph.progress.printed
+        self.graph.spawn(dataclasses.replace(spec, options=options))
+        self.starting[name] = (reason, len(self.deaths[name]))
+
+    def _announce(self, name: str, reason: str, n: int) -> None:
+        spec = self.graph.specs[name]
+        log(f"stage {name} is live again (restart {n})")
+        if spec.stage == "sink":
+            sent = self.graph.progress.replay_to_sink(self.graph.session)
+            log(f"gave the restarted sink {sent} results it had not printed")
+        elif spec.stage not in ("source", "coarse", "fine"):  # workers' clusters were reassigned already
+            self.graph.session.put(self.graph.topics.restarted, encode(StageRestarted(name, spec.stage, reason, n)))
 
 
 def cmd_launch(args) -> int:
@@ -218,7 +350,7 @@ def cmd_launch(args) -> int:
     from common.recording import RecordingError
     try:
         graph = Graph(flow, str(models), camera, overrides, source, args.json, args.frames, args.cv_threads,
-                      args.record)
+                      args.record, args.live_fps)
         return graph.run()
     except (RuntimeError, RecordingError) as exc:
         fail(str(exc))
@@ -245,6 +377,9 @@ def add_commands(sub) -> None:
     p.add_argument("--record", metavar="OUT.mcap", help="record every message of the run to an mcap file")
     p.add_argument("--json", action="store_true", help="one JSON object per line per frame")
     p.add_argument("--frames", type=int, default=0, help="stop after N frames")
+    p.add_argument("--live-fps", type=float, default=0.0, metavar="FPS",
+                   help="treat the source as a live camera at FPS frames per second: when the graph is busy "
+                        "the newest frame wins and older ones are reported dropped")
     p.add_argument("--listen", help="the router's endpoint, overriding dataflow.yaml (e.g. tcp/127.0.0.1:0)")
     p.add_argument("--cv-threads", type=int, default=1,
                    help="OpenCV threads per stage process (1 suits pipelining; the cores for one frame at a time)")

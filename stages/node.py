@@ -44,6 +44,20 @@ def session_config(mode: str, listen: list[str] = (), connect: list[str] = ()) -
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    # A lost link (a cable pulled, a host gone: no FIN, TCP keeps retransmitting for minutes) is noticed
+    # only by the lease: each end announces its lease and the other end closes the session after that
+    # long without receiving anything (keep-alives included); the router then drops the session's
+    # liveliness tokens, so a worker's unanswered clusters go to the other workers (WorkerPool). zenoh's
+    # 10 s default would hold them that long; 3 s still leaves ample margin on a loaded machine: zenoh
+    # sends the keep-alives from its own threads, not Python's, and times only the wait on the socket,
+    # not the time a callback blocks (a full inbox, a recorder) - so backpressure never expires a lease.
+    conf.insert_json5("transport/link/tx/lease", "3000")
+    conf.insert_json5("transport/link/tx/keep_alive", "4")  # keep-alives per lease (750 ms), zenoh's default
+    # A client whose session closed reconnects by itself, forever, retrying with connect/retry's period
+    # (its subscribers and tokens are declared again, so a worker rejoins as it was). zenoh's default
+    # backs off 1 s, 2 s, 4 s; a flat 1 s brings a worker back within a second of its link's return.
+    # (The first connection is unchanged: one try, and a client exits if its router is not there.)
+    conf.insert_json5("connect/retry", "{period_init_ms: 1000, period_max_ms: 1000, period_increase_factor: 2}")
     return conf
 
 
@@ -166,19 +180,24 @@ class WorkerPool:
     """The live RANSAC/LM workers of one pass, from their liveliness tokens, and the dispatch of a frame's
     clusters to them with best-fit decreasing (common.scheduler).
 
-    Work sent and not yet answered is remembered; when a worker's token disappears (it died, or its link
-    did), its unanswered clusters are dispatched again to the workers still live. Each cluster's RANSAC is
-    seeded by the cluster alone, so the frame's result is the same as if nothing had happened.
+    Work sent and not yet answered is remembered. When a worker's token disappears (it died, or its link
+    did), or it has not answered within ``deadline_s`` (hung, with its token still live), its unanswered
+    clusters are dispatched again to the other live workers; a worker that missed a deadline gets no new
+    work until it answers again. Each cluster's RANSAC is seeded by the cluster alone, so the frame's
+    result is the same as if nothing had happened.
     """
 
     def __init__(self, node: Node, pass_name: str):
         self.node, self.pass_name = node, pass_name
+        self.deadline_s = float(node.spec.options.get("deadlines", {}).get(pass_name, 10.0))
         self.live: set[str] = set()
-        self.outstanding: dict[tuple, Work] = {}  # (frame id, worker, cluster ids) -> the work sent
+        self.late: set[str] = set()  # workers that missed a deadline and have not answered since
+        self.outstanding: dict[tuple, tuple[Work, float]] = {}  # (frame, worker, cluster ids) -> (work, sent at)
         self._lock = threading.Lock()
         self._results = node.session.declare_subscriber(node.topics.hypotheses(pass_name), self._on_result)
         self._sub = node.session.liveliness().declare_subscriber(
             node.topics.workers_alive(pass_name), self._on_token, history=True)
+        threading.Thread(target=self._watch_deadlines, daemon=True).start()
 
     def _on_result(self, sample: zenoh.Sample) -> None:
         try:
@@ -187,6 +206,7 @@ class WorkerPool:
             return  # the collector that consumes these logs it
         with self._lock:
             self.outstanding.pop((msg.frame_id, msg.worker, tuple(msg.cluster_ids)), None)
+            self.late.discard(msg.worker)
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         worker = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -195,19 +215,33 @@ class WorkerPool:
                 self.live.add(worker)
                 return
             self.live.discard(worker)
-            orphaned = [self.outstanding.pop(key) for key in list(self.outstanding) if key[1] == worker]
+            self.late.discard(worker)
+            orphaned = [self.outstanding.pop(key)[0] for key in list(self.outstanding) if key[1] == worker]
         if orphaned:  # not on zenoh's delivery thread: waiting for a live worker must not block it
-            threading.Thread(target=self._reassign, args=(worker, orphaned), daemon=True).start()
+            threading.Thread(target=self._reassign, args=(worker, orphaned, "left"), daemon=True).start()
 
-    def _reassign(self, gone: str, orphaned: list) -> None:
+    def _watch_deadlines(self) -> None:
+        while self.node.running:
+            time.sleep(min(0.2, self.deadline_s / 4))
+            now = time.time()
+            with self._lock:
+                overdue = [key for key, (_, sent) in self.outstanding.items() if now - sent > self.deadline_s]
+                by_worker: dict[str, list] = {}
+                for key in overdue:
+                    by_worker.setdefault(key[1], []).append(self.outstanding.pop(key)[0])
+                    self.late.add(key[1])
+            for worker, orphaned in by_worker.items():
+                self._reassign(worker, orphaned, f"gave no result in {self.deadline_s:g} s")
+
+    def _reassign(self, gone: str, orphaned: list, why: str) -> None:
         for work in orphaned:
-            workers = self.workers()
+            workers = [w for w in self.workers() if w != gone] or self.workers()
             if not workers:
-                log(self.node.spec.node, f"frame {work.frame_id}: worker {gone} left and no {self.pass_name} "
+                log(self.node.spec.node, f"frame {work.frame_id}: worker {gone} {why} and no {self.pass_name} "
                                          f"worker is live: {len(work.clusters)} clusters wait")
                 return
             plan = assign_clusters([len(c.idx) for c in work.clusters], workers)
-            log(self.node.spec.node, f"frame {work.frame_id}: worker {gone} left; {len(work.clusters)} "
+            log(self.node.spec.node, f"frame {work.frame_id}: worker {gone} {why}; {len(work.clusters)} "
                                      f"{self.pass_name} clusters reassigned to {', '.join(w for w in plan if plan[w])}")
             for worker, idx in plan.items():
                 if idx:
@@ -216,15 +250,15 @@ class WorkerPool:
 
     def _send(self, work: Work) -> None:
         with self._lock:
-            self.outstanding[(work.frame_id, work.worker, tuple(c.id for c in work.clusters))] = work
+            self.outstanding[(work.frame_id, work.worker, tuple(c.id for c in work.clusters))] = (work, time.time())
         self.node.put(self.node.topics.work(self.pass_name, work.worker), work)
 
     def workers(self, wait_s: float = 30.0) -> list[str]:
-        """The live workers, waiting up to ``wait_s`` for a first one."""
+        """The live workers (those not late, when there are any), waiting up to ``wait_s`` for a first one."""
         deadline = time.time() + wait_s
         while True:
             with self._lock:
-                live = sorted(self.live)
+                live = sorted(self.live - self.late) or sorted(self.live)
             if live or time.time() > deadline or not self.node.running:
                 return live
             time.sleep(0.05)
@@ -259,9 +293,15 @@ def stage_main(run) -> None:
 
 class PassCollector:
     """Gathers, per frame, the matches, the plan of one pose-estimation pass and every worker's results;
-    ``add`` returns the frame's complete state once nothing is missing (messages may come in any order)."""
+    ``add`` returns the frame's complete state once nothing is missing (messages may come in any order).
+
+    A frame still incomplete after ``STALE_S`` is forgotten (late results of a worker whose clusters were
+    reassigned, or a frame whose source has long reported it dropped), so the state held stays bounded."""
+
+    STALE_S = 120.0
 
     def __init__(self, node: Node, pass_name: str):
+        self.node = node
         self.frames: dict[int, dict] = {}
         self._kinds = {MatchesMsg: "matches", Plan: "plan", Hypotheses: "results"}
         node.subscribe(node.topics.matches, MatchesMsg)
@@ -270,7 +310,14 @@ class PassCollector:
 
     def add(self, message) -> dict | None:
         kind = self._kinds[type(message)]
-        state = self.frames.setdefault(message.frame_id, {"results": {}})
+        now = time.time()
+        stale = [fid for fid, st in self.frames.items() if now - st["since"] > self.STALE_S]
+        for fid in stale:
+            del self.frames[fid]
+        if stale:
+            log(self.node.spec.node, f"forgot {len(stale)} incomplete frames after {self.STALE_S:g} s: "
+                                     f"{', '.join(map(str, stale[:10]))}")
+        state = self.frames.setdefault(message.frame_id, {"results": {}, "since": now})
         if kind == "results":
             for cid, hyps in zip(message.cluster_ids, message.results):
                 state["results"][cid] = hyps

@@ -1,11 +1,14 @@
 """The result sink: Detections -> stdout in frame order, as ``moped detect`` prints them; ends when the
-source's EndOfStream says every frame is accounted for (detected or dropped)."""
+source's EndOfStream says every frame is accounted for (detected or dropped).
+
+Each frame is printed once (a frame sent again after a stage restart may come twice); after printing, the
+sink says how far it got (SinkProgress), so that a restarted sink resumes there (``options.resume_next``)."""
 from __future__ import annotations
 
 import sys
 import time
 
-from common.messages import Detections, EndOfStream, FrameDropped
+from common.messages import Detections, EndOfStream, FrameDropped, SinkProgress
 from common.pipeline import Detection
 from stages.node import Node, NodeSpec, log, stage_main
 
@@ -19,24 +22,28 @@ def run(spec: NodeSpec) -> None:
     node.subscribe(node.topics.end, EndOfStream)
     node.announce()
     ready: dict[int, Detections | FrameDropped] = {}
-    state = {"next": 0, "total": None}
+    state = {"next": int(spec.options.get("resume_next", 0)), "total": None}
 
     def on_message(topic: str, msg) -> None:
+        start = state["next"]
         if isinstance(msg, EndOfStream):
             state["total"] = msg.frames
             for frame_id in msg.dropped:
                 ready.setdefault(frame_id, FrameDropped(frame_id, "", "source", "graph busy"))
-        else:
-            ready[msg.frame_id] = msg
+        elif msg.frame_id >= start:
+            ready.setdefault(msg.frame_id, msg)
         while state["next"] in ready:
             out = ready.pop(state["next"])
             if isinstance(out, Detections):
                 objects = [Detection(o.model, o.rvec, o.tvec, o.score, o.inliers) for o in out.objects]
                 latency = (time.time() - out.stamps["source"][0]) * 1000 if "source" in out.stamps else 0.0
                 print(format_result(out.name, objects, out.timings_ms, latency, as_json), flush=True)
-            elif out.name:
-                log(spec.node, f"frame {out.frame_id} ({out.name}) dropped by {out.stage}: {out.reason}")
+            else:
+                named = f" ({out.name})" if out.name else ""
+                log(spec.node, f"frame {out.frame_id}{named} dropped by {out.stage}: {out.reason}")
             state["next"] += 1
+        if state["next"] > start:
+            node.put(node.topics.printed, SinkProgress(state["next"]))
         if state["total"] is not None and state["next"] >= state["total"]:
             node.stop()
 

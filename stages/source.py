@@ -1,16 +1,18 @@
 """The frame source: images, a video file or a camera -> Frame messages, round-robin over extraction
-replicas. File inputs wait for the graph (at most ``queue_size`` frames in flight, nothing dropped); a live
-camera drops the frame it cannot send (so the newest frame wins) and counts it."""
+replicas. At most ``queue_size`` frames are in flight. File inputs wait for the graph (nothing dropped); a
+live input (a camera, or files paced with ``live_fps``) keeps only the newest frame waiting and reports each
+older one dropped. The source ends (EndOfStream) once every frame it produced has a result or is dropped."""
 from __future__ import annotations
 
 import glob
+import queue
 import threading
 import time
 from pathlib import Path
 
 import cv2
 
-from common.messages import EndOfStream, Frame, MessageError, decode
+from common.messages import EndOfStream, Frame, FrameDropped, MessageError, StageRestarted, decode
 from stages.node import Node, NodeSpec, log, stage_main
 
 IMAGE_SUFFIXES = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
@@ -82,45 +84,163 @@ def frames(spec: str):
     capture.release()
 
 
-def run(spec: NodeSpec) -> None:
-    node = Node(spec)
-    extractors = spec.replicas.get("extraction", 1)
-    limit = int(spec.options.get("frames", 0))
-    live = spec.options["source"].startswith("camera:")
-    done: set[int] = set()
-    lock = threading.Condition()
+class FrameWindow:
+    """The frames in flight (sent, no result yet), bounded by the source's ``queue_size``.
 
-    def on_done(sample) -> None:
+    A frame leaves the window when its Detections or FrameDropped arrive. When the launcher restarts a
+    stage (StageRestarted), the frames in flight may have died with it: each is sent again (a duplicate
+    result is harmless: the sink prints a frame once), up to ``RETRIES`` times, so that a frame that kills
+    a stage cannot kill it for ever; a frame caught by one more restart, or with no result after
+    ``timeout_s``, is reported dropped with the reason. Nothing is lost silently.
+    """
+
+    RETRIES = 2
+
+    def __init__(self, node: Node, extractors: int, size: int, timeout_s: float):
+        self.node, self.extractors, self.size, self.timeout_s = node, extractors, size, timeout_s
+        self.inflight: dict[int, list] = {}  # frame id -> [Frame or None (cannot be sent again), sent at, sends]
+        self.done: set[int] = set()
+        self._events: list[StageRestarted] = []
+        self._cv = threading.Condition()
+
+    def on_done(self, sample) -> None:
         try:
             frame_id = decode(sample.payload.to_bytes(), str(sample.key_expr)).frame_id
         except MessageError:
             return
-        with lock:
-            done.add(frame_id)
-            lock.notify_all()
+        with self._cv:
+            self.done.add(frame_id)
+            self.inflight.pop(frame_id, None)
+            self._cv.notify_all()
 
-    node.session.declare_subscriber(node.topics.detections, on_done)
-    node.session.declare_subscriber(node.topics.dropped, on_done)
+    def on_restarted(self, sample) -> None:
+        try:
+            event = decode(sample.payload.to_bytes(), str(sample.key_expr), StageRestarted)
+        except MessageError as exc:
+            log(self.node.spec.node, f"dropped a message: {exc}")
+            return
+        with self._cv:
+            self._events.append(event)
+            self._cv.notify_all()
+
+    def send(self, frame: Frame, sends: int = 1) -> None:
+        with self._cv:
+            self.inflight[frame.frame_id] = [frame, time.time(), sends]
+        self.node.put(self.node.topics.frames(frame.frame_id % self.extractors), frame)
+
+    def drop(self, frame_id: int, name: str, reason: str) -> None:
+        with self._cv:
+            self.inflight.pop(frame_id, None)
+            self.done.add(frame_id)
+        self.node.put(self.node.topics.dropped, FrameDropped(frame_id, name, "source", reason))
+
+    def expect(self, frame_id: int) -> None:
+        """A frame an earlier source process sent: its result is awaited, but it cannot be sent again."""
+        with self._cv:
+            self.inflight.setdefault(frame_id, [None, time.time(), 1 + self.RETRIES])
+
+    def _service(self) -> None:
+        """Act on restarts and timeouts (on the source's own thread: sending may block)."""
+        with self._cv:
+            events, self._events = self._events, []
+            now = time.time()
+            stale = [(fid, e[0]) for fid, e in self.inflight.items() if now - e[1] > self.timeout_s]
+        for fid, frame in stale:
+            self.drop(fid, frame.name if frame else "", f"no result within {self.timeout_s:g} s")
+        for event in events:
+            with self._cv:
+                caught = sorted(self.inflight.items())
+            for fid, (frame, _, sends) in caught:
+                if frame is None or sends > self.RETRIES:
+                    self.drop(fid, frame.name if frame else "", f"in flight when {event.node} died "
+                                                                f"({event.reason}), after {sends - 1} retries")
+                else:
+                    self.send(frame, sends + 1)
+            if caught:
+                log(self.node.spec.node, f"{event.node} restarted: {len(caught)} frames in flight sent again "
+                                         f"or dropped")
+
+    def wait(self, until) -> None:
+        """Wait, acting on restarts and timeouts, until ``until()`` holds (or the node stops)."""
+        while self.node.running:
+            self._service()
+            with self._cv:
+                if until():
+                    return
+                self._cv.wait(0.1)
+
+    def has_room(self) -> bool:
+        return len(self.inflight) < self.size
+
+
+def read_frames(spec: NodeSpec, mailbox: queue.Queue, live: bool, window: FrameWindow) -> None:
+    """Put the input's frames into ``mailbox`` (a single slot). A file input waits for the slot to be taken;
+    a live one replaces the waiting frame, which is dropped: the newest frame wins."""
+    options = spec.options
+    fps = float(options.get("live_fps") or 0)
+    limit = int(options.get("frames") or 0)
+    resume = options.get("resume") or {}
+    skip = set(resume.get("done", []))
+    frame_id = int(resume.get("next", 0)) if live else 0
+    try:
+        for name, encoding, data, shape in frames(options["source"]):
+            if limit and frame_id >= limit or not window.node.running:
+                break
+            now = time.time()
+            if live or frame_id not in skip:
+                frame = Frame(frame_id, name, encoding, data, shape, "uint8", {"source": [now, now]})
+                if not live:
+                    while window.node.running:
+                        try:
+                            mailbox.put(frame, timeout=0.2)
+                            break
+                        except queue.Full:
+                            continue
+                else:
+                    try:
+                        older = mailbox.get_nowait()
+                        window.drop(older.frame_id, older.name, "graph busy: a newer frame came first")
+                    except queue.Empty:
+                        pass
+                    mailbox.put(frame)
+            frame_id += 1
+            if fps:
+                time.sleep(max(0.0, 1.0 / fps - (time.time() - now)))
+    finally:
+        mailbox.put(frame_id)  # end of input: how many frame ids were produced
+
+
+def run(spec: NodeSpec) -> None:
+    node = Node(spec)
+    live = spec.options["source"].startswith("camera:") or bool(spec.options.get("live_fps"))
+    window = FrameWindow(node, spec.replicas.get("extraction", 1), spec.queue_size,
+                         float(spec.options.get("frame_timeout_s", 60.0)))
+    for key in (node.topics.detections, node.topics.dropped):
+        node.session.declare_subscriber(key, window.on_done)
+    node.session.declare_subscriber(node.topics.restarted, window.on_restarted)
+    resume = spec.options.get("resume") or {}
+    if live:
+        done = set(resume.get("done", []))
+        for frame_id in range(int(resume.get("next", 0))):
+            if frame_id not in done:
+                window.expect(frame_id)
     node.announce()
-    sent, dropped = 0, []
-    for frame_id, (name, encoding, data, shape) in enumerate(frames(spec.options["source"])):
-        if limit and frame_id >= limit or not node.running:
+    mailbox: queue.Queue = queue.Queue(maxsize=1)
+    reader = threading.Thread(target=read_frames, args=(spec, mailbox, live, window), daemon=True)
+    reader.start()
+    total = None
+    while total is None and node.running:
+        window.wait(lambda: window.has_room() and not mailbox.empty())
+        if not node.running:
             break
-        with lock:
-            while sent - len(done) >= spec.queue_size and not live and node.running:
-                lock.wait(0.2)
-            full = sent - len(done) >= spec.queue_size
-        if live and full:
-            dropped.append(frame_id)
-            continue
-        now = time.time()
-        node.put(node.topics.frames(frame_id % extractors),
-                 Frame(frame_id, name, encoding, data, shape, "uint8", {"source": [now, now]}))
-        sent += 1
-    total = sent + len(dropped)
-    if dropped:
-        log(spec.node, f"dropped {len(dropped)} of {total} live frames (graph busy)")
-    node.put(node.topics.end, EndOfStream(total, dropped))
+        item = mailbox.get()
+        if isinstance(item, int):
+            total = item
+        else:
+            window.send(item)
+    window.wait(lambda: not window.inflight)
+    if total is not None and node.running:
+        node.put(node.topics.end, EndOfStream(total, []))
     node.close()
 
 

@@ -27,9 +27,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 class Launch:
-    """``moped launch`` in a subprocess; ``endpoint`` is read from its stderr once the graph listens."""
+    """``moped launch`` in a subprocess; ``endpoint`` is read from its stderr once the graph listens.
+    A launch still running when its test ends is stopped (``stop_all``, from conftest)."""
+
+    started: list["Launch"] = []
 
     def __init__(self, *args):
+        Launch.started.append(self)
         self.proc = subprocess.Popen([sys.executable, "-m", "launcher.cli", "launch", "--listen", "tcp/127.0.0.1:0",
                                       "--json", *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True)
@@ -45,6 +49,17 @@ class Launch:
             if "graph listening on " in line:
                 self.endpoint = line.split("graph listening on ")[1].split()[0]
                 self._ready.set()
+
+    @classmethod
+    def stop_all(cls):
+        for launch in cls.started:
+            if launch.proc.poll() is None:
+                launch.proc.terminate()
+                try:
+                    launch.proc.wait(15)
+                except subprocess.TimeoutExpired:
+                    launch.proc.kill()
+        cls.started.clear()
 
     def wait_listening(self, timeout=60):
         assert self._ready.wait(timeout), "".join(self.stderr)
