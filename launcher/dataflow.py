@@ -29,7 +29,7 @@ STAGES: dict[str, tuple[dict[str, str], list[str]]] = {
 SCALABLE = {"extraction", "matching", "coarse", "fine"}
 QUEUE_POLICIES = ("backpressure", "drop-oldest")
 TOP_KEYS = {"zenoh", "models", "camera", "config", "nodes"}
-ZENOH_KEYS = {"listen", "prefix"}
+ZENOH_KEYS = {"listen", "prefix", "credentials"}
 NODE_KEYS = {"id", "stage", "replicas", "inputs", "outputs", "queue_size", "queue_policy", "timeout_s"}
 # what a node's timeout_s bounds: the source gives up a frame with no result, a scheduler gives a worker's
 # unanswered clusters to other workers
@@ -60,6 +60,7 @@ class Dataflow:
     models: str | None = None
     camera: str | None = None
     config: dict = field(default_factory=dict)
+    credentials: str | None = None  # a user:password file (common.access): only its users may join
 
     def node(self, stage: str) -> NodeDef:
         return next(n for n in self.nodes if n.stage == stage)
@@ -94,12 +95,11 @@ def parse_dataflow(doc, name: str = "dataflow.yaml", base: Path | None = None) -
     nodes = [_parse_node(n, f"{name}: nodes[{i}]") for i, n in enumerate(raw_nodes)]
     _check_graph(nodes, name)
 
-    def path(key):
-        value = doc.get(key)
+    def path(value):
         return None if value is None else str((base / value) if base and not Path(value).is_absolute() else value)
 
     return Dataflow(nodes, str(zen.get("listen", "tcp/127.0.0.1:7447")), str(zen.get("prefix", "moped/")),
-                    path("models"), path("camera"), config)
+                    path(doc.get("models")), path(doc.get("camera")), config, path(zen.get("credentials")))
 
 
 def _parse_node(raw, where: str) -> NodeDef:

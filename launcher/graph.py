@@ -80,7 +80,8 @@ class Graph:
         deadlines = {p: self.flow.timeout_s(p) for p in ("coarse", "fine")}
         return NodeSpec(node_id, stage, self.endpoint, self.flow.prefix, replica, replicas, queue_size, policy,
                         self.config, self.models, self.camera.to_dict(),
-                        {"cv_threads": self.cv_threads, "deadlines": deadlines, **options})
+                        {"cv_threads": self.cv_threads, "deadlines": deadlines, **options},
+                        self.flow.credentials or "")
 
     def spawn(self, spec: NodeSpec) -> subprocess.Popen:
         cmd = [sys.executable, "-m", STAGE_MODULES[spec.stage], "--spec", json.dumps(dataclasses.asdict(spec))]
@@ -114,14 +115,16 @@ class Graph:
     def start(self) -> subprocess.Popen:
         """Open the router, start every stage, wait for them, start the source; returns the sink process."""
         try:
-            self.session = zenoh.open(session_config("router", listen=[self.endpoint]))
+            self.session = zenoh.open(session_config("router", listen=[self.endpoint],
+                                                     credentials=self.flow.credentials))
         except zenoh.ZError as exc:
             raise RuntimeError(f"cannot listen on {self.endpoint}: {str(exc).split(' at ')[0]} "
                                f"(another graph running? use --listen tcp/127.0.0.1:0)") from None
         self._tokens = self.session.liveliness().declare_subscriber(self.topics.all_alive(), self._on_token,
                                                                     history=True)
         self.progress.follow(self.session)
-        log(f"graph listening on {self.endpoint} (attach workers with: moped worker --connect {self.endpoint})")
+        login = f" --credentials {self.flow.credentials}" if self.flow.credentials else ""
+        log(f"graph listening on {self.endpoint} (attach workers with: moped worker --connect {self.endpoint}{login})")
         if self.record:
             from launcher.recording import models_by_name, start_recording
             self.recording = start_recording(self.session, self.record, self.flow.prefix, [],
@@ -309,6 +312,17 @@ class Supervisor:
             self.graph.session.put(self.graph.topics.restarted, encode(StageRestarted(name, spec.stage, reason, n)))
 
 
+def check_credentials(path: str | None) -> None:
+    """Fail with one line when a given credentials file is unusable (before any process starts)."""
+    from common.access import AccessError, read_credentials
+    from launcher.cli import fail
+    if path:
+        try:
+            read_credentials(path)
+        except AccessError as exc:
+            fail(str(exc))
+
+
 def cmd_launch(args) -> int:
     from launcher.cli import camera_from_args, fail
     from launcher.demo import ensure_demo
@@ -318,6 +332,9 @@ def cmd_launch(args) -> int:
         fail(str(exc))
     if args.listen:
         flow.listen = args.listen
+    if args.credentials:
+        flow.credentials = args.credentials
+    check_credentials(flow.credentials)
     models, camera, source = args.models or flow.models, camera_from_args(args), args.source
     if camera is None and flow.camera:
         from common.camera import CameraError, load_camera
@@ -358,13 +375,20 @@ def cmd_launch(args) -> int:
 
 def cmd_worker(args) -> int:
     """Attach one RANSAC/LM worker to a running graph (on this machine or another)."""
+    from launcher.cli import fail
     passes = ["coarse", "fine"] if args.passes == "both" else [args.passes]
     worker_id = args.id or f"{socket.gethostname()}-{os.getpid()}"
+    check_credentials(args.credentials)
     spec = NodeSpec(f"worker-{worker_id}", "coarse", args.connect, args.prefix,
-                    options={"worker_id": worker_id, "passes": passes, "cv_threads": 1})
+                    options={"worker_id": worker_id, "passes": passes, "cv_threads": 1},
+                    credentials=args.credentials or "")
     from stages import worker
     log(f"worker {worker_id} serving {', '.join(passes)} on {args.connect}")
-    worker.run(spec)
+    try:
+        worker.run(spec)
+    except zenoh.ZError:
+        fail(f"cannot connect to {args.connect}" + (" with those credentials" if args.credentials else
+                                                    " (does the graph need --credentials?)"))
     return 0
 
 
@@ -381,6 +405,8 @@ def add_commands(sub) -> None:
                    help="treat the source as a live camera at FPS frames per second: when the graph is busy "
                         "the newest frame wins and older ones are reported dropped")
     p.add_argument("--listen", help="the router's endpoint, overriding dataflow.yaml (e.g. tcp/127.0.0.1:0)")
+    p.add_argument("--credentials", metavar="FILE", help="user:password lines: only these users may join "
+                   "(overrides zenoh.credentials of dataflow.yaml; see README, Access)")
     p.add_argument("--cv-threads", type=int, default=1,
                    help="OpenCV threads per stage process (1 suits pipelining; the cores for one frame at a time)")
     add_detector_options(p, models_required=False)
@@ -390,4 +416,5 @@ def add_commands(sub) -> None:
     p.add_argument("--pass", dest="passes", choices=["coarse", "fine", "both"], default="both")
     p.add_argument("--prefix", default="moped/")
     p.add_argument("--id", help="worker id (default HOST-PID)")
+    p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
     p.set_defaults(func=cmd_worker)

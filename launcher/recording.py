@@ -37,12 +37,15 @@ def start_recording(session: zenoh.Session, out: str, prefix: str, topics: list[
     return LiveRecording(session, keys, Recorder(out, models, camera, metadata))
 
 
-def _open_client(endpoint: str) -> zenoh.Session:
+def _open_client(endpoint: str, credentials: str | None) -> zenoh.Session:
+    from common.access import AccessError
     from launcher.cli import fail
     try:
-        return zenoh.open(session_config("client", connect=[endpoint]))
+        return zenoh.open(session_config("client", connect=[endpoint], credentials=credentials))
+    except AccessError as exc:
+        fail(str(exc))
     except zenoh.ZError:
-        fail(f"cannot connect to {endpoint}")
+        fail(f"cannot connect to {endpoint}" + (" (with those credentials)" if credentials else ""))
 
 
 def _until_signal():
@@ -62,7 +65,7 @@ def cmd_record(args) -> int:
     except RecordingError as exc:
         fail(str(exc))
     stop = _until_signal()
-    session = _open_client(args.connect)
+    session = _open_client(args.connect, args.credentials)
     try:
         try:
             live = start_recording(session, args.out, args.prefix, args.topics, models, camera)
@@ -91,7 +94,7 @@ def cmd_replay(args) -> int:
     if not Path(args.file).is_file():
         fail(f"recording {args.file}: no such file")
     stop = _until_signal()
-    session = _open_client(args.connect)
+    session = _open_client(args.connect, args.credentials)
     try:
         n = replay(args.file, session, args.topics, args.rate, args.fast, args.loop, args.start, args.prefix,
                    running=lambda: not stop.is_set())
@@ -133,6 +136,7 @@ def add_commands(sub) -> None:
     p = sub.add_parser("record", help="record a running graph's messages to an mcap file")
     p.add_argument("out", metavar="OUT.mcap")
     p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the graph's router endpoint")
+    p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
     p.add_argument("--prefix", default="moped/")
     p.add_argument("--topics", nargs="+", default=[], metavar="PATTERN",
                    help="zenoh key expressions to record (default: PREFIX**)")
@@ -145,6 +149,7 @@ def add_commands(sub) -> None:
     p = sub.add_parser("replay", help="publish a recording's messages into a running graph")
     p.add_argument("file", metavar="IN.mcap")
     p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the graph's router endpoint")
+    p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
     p.add_argument("--prefix", default="moped/", help="the graph's topic prefix (where it reports finished frames)")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--rate", type=float, default=1.0, help="speed factor over the recorded timing")
