@@ -23,9 +23,11 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
+from common.access import login
 from common.camera import Camera
 from common.config import DetectorConfig
 from common.messages import ClusterData, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode, encode
@@ -36,9 +38,11 @@ from common.topics import Topics
 INBOX_MESSAGES_PER_FRAME = 16
 
 
-def session_config(mode: str, listen: list[str] = (), connect: list[str] = ()) -> zenoh.Config:
+def session_config(mode: str, listen: list[str] = (), connect: list[str] = (),
+                   credentials: str | None = None) -> zenoh.Config:
     """A zenoh configuration with multicast scouting off: processes find each other only through the
-    endpoints given (the launcher's listening router on loopback, by default)."""
+    endpoints given (the launcher's listening router on loopback, by default). With a ``credentials``
+    file (common.access), a router admits only its users and a client logs in as its first."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -58,6 +62,12 @@ def session_config(mode: str, listen: list[str] = (), connect: list[str] = ()) -
     # backs off 1 s, 2 s, 4 s; a flat 1 s brings a worker back within a second of its link's return.
     # (The first connection is unchanged: one try, and a client exits if its router is not there.)
     conf.insert_json5("connect/retry", "{period_init_ms: 1000, period_max_ms: 1000, period_increase_factor: 2}")
+    if credentials:
+        user, password = login(credentials)
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+        if mode == "router":
+            conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(credentials).resolve())))
     return conf
 
 
@@ -80,6 +90,7 @@ class NodeSpec:
     models: str = ""
     camera: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)
+    credentials: str = ""  # a credentials file's path (common.access), when the graph needs a login
 
     def detector_config(self) -> DetectorConfig:
         return DetectorConfig().with_overrides(self.config)
@@ -94,7 +105,8 @@ class Node:
     def __init__(self, spec: NodeSpec):
         self.spec = spec
         self.topics = Topics(spec.prefix)
-        self.session = zenoh.open(session_config("client", connect=[spec.endpoint]))
+        self.session = zenoh.open(session_config("client", connect=[spec.endpoint],
+                                                 credentials=spec.credentials or None))
         self.inbox: queue.Queue = queue.Queue(maxsize=max(1, spec.queue_size) * INBOX_MESSAGES_PER_FRAME)
         self.dropped = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
