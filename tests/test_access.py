@@ -1,7 +1,6 @@
 """Access control on a running graph (real processes, zenoh on loopback): with a credentials file only its
 users can join; a session without them cannot connect, so it can neither publish frames nor receive
 results, while a logged-in client runs frames through the graph as usual."""
-import os
 import subprocess
 import sys
 import threading
@@ -82,3 +81,12 @@ def test_only_configured_users_can_publish_frames_or_receive_results(tmp_path):
     assert_same(printed, in_process(demo.models, demo.camera, images))
     assert sorted(results) == list(range(len(images)))
     assert not any("error" in line for line in launch.stderr), "".join(launch.stderr)
+
+
+def test_no_unsafe_deserialisation_anywhere_in_the_code():
+    """Everything read from outside (messages, models, YAML, recordings) goes through data-only parsers."""
+    unsafe = ("import pickle", "from pickle", "allow_pickle=True", "yaml.load(", "yaml.unsafe_load", "marshal.",
+              "shelve.", "eval(", "exec(")
+    found = [f"{path.relative_to(ROOT)}: {word}" for folder in ("common", "stages", "launcher", "bench")
+             for path in (ROOT / folder).rglob("*.py") for word in unsafe if word in path.read_text()]
+    assert found == []
