@@ -3,6 +3,7 @@
 zenoh:
   listen: tcp/127.0.0.1:7447     # the launcher's router; other processes connect here (0 = any free port)
   prefix: moped/
+  # credentials: graph.credentials  # user:password lines: only these users may join (README, Access)
 models: null                     # a folder of model files; null = the embedded demo's cards
 camera: null                     # ROS camera_info YAML; null = the demo's camera
 config:                          # DetectorConfig overrides (common/config.py holds the paper's defaults)
