@@ -150,15 +150,18 @@ class FrameWindow:
         for event in events:
             with self._cv:
                 caught = sorted(self.inflight.items())
+            again = 0
             for fid, (frame, _, sends) in caught:
                 if frame is None or sends > self.RETRIES:
-                    self.drop(fid, frame.name if frame else "", f"in flight when {event.node} died "
-                                                                f"({event.reason}), after {sends - 1} retries")
+                    tried = f"after {sends - 1} retries" if frame else "sent before the source restarted"
+                    self.drop(fid, frame.name if frame else "",
+                              f"in flight when {event.node} died ({event.reason}), {tried}")
                 else:
                     self.send(frame, sends + 1)
+                    again += 1
             if caught:
-                log(self.node.spec.node, f"{event.node} restarted: {len(caught)} frames in flight sent again "
-                                         f"or dropped")
+                log(self.node.spec.node, f"{event.node} restarted: {again} frames in flight sent again, "
+                                         f"{len(caught) - again} dropped")
 
     def wait(self, until) -> None:
         """Wait, acting on restarts and timeouts, until ``until()`` holds (or the node stops)."""
