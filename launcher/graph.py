@@ -29,7 +29,8 @@ import zenoh
 
 from common.camera import Camera
 from common.config import ConfigError, DetectorConfig, parse_set_options
-from common.messages import MessageError, SinkProgress, StageRestarted, decode, encode
+from common.messages import (Detections, EndOfStream, FrameDropped, MessageError, SinkProgress, StageRestarted,
+                             decode, encode)
 from common.topics import Topics
 from launcher.dataflow import Dataflow, DataflowError, load_dataflow
 from stages.node import NodeSpec, session_config
@@ -197,20 +198,22 @@ class FrameProgress:
 
     def __init__(self, topics: Topics):
         self.topics = topics
-        self.done: set[int] = set()
+        self.finished_below = 0        # every frame before this one is finished ...
+        self.finished: set[int] = set()  # ... and so are these, after it (bounded by the frames in flight)
         self.printed = 0
         self.unprinted: dict[int, tuple[str, bytes]] = {}  # frame id -> (key, payload), for a restarted sink
         self.end: tuple[str, bytes] | None = None
         self._lock = threading.Lock()
 
     def follow(self, session: zenoh.Session) -> None:
-        self._subs = [session.declare_subscriber(key, self._on_sample)
-                      for key in (self.topics.detections, self.topics.dropped, self.topics.end, self.topics.printed)]
+        self._expect = {self.topics.detections: Detections, self.topics.dropped: FrameDropped,
+                        self.topics.end: EndOfStream, self.topics.printed: SinkProgress}
+        self._subs = [session.declare_subscriber(key, self._on_sample) for key in self._expect]
 
     def _on_sample(self, sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         try:
-            msg = decode(payload, key)
+            msg = decode(payload, key, self._expect.get(key))
         except MessageError:
             return  # the stages that consume these log it
         with self._lock:
@@ -220,16 +223,23 @@ class FrameProgress:
                     del self.unprinted[frame_id]
             elif key == self.topics.end:
                 self.end = (key, payload)
-            elif msg.frame_id >= self.printed:
-                self.done.add(msg.frame_id)
-                self.unprinted.setdefault(msg.frame_id, (key, payload))
             else:
-                self.done.add(msg.frame_id)
+                self._finish(msg.frame_id)
+                if msg.frame_id >= self.printed:
+                    self.unprinted.setdefault(msg.frame_id, (key, payload))
+
+    def _finish(self, frame_id: int) -> None:
+        if frame_id >= self.finished_below:
+            self.finished.add(frame_id)
+        while self.finished_below in self.finished:
+            self.finished.remove(self.finished_below)
+            self.finished_below += 1
 
     def source_resume(self, window: int) -> dict:
         """Where a restarted source takes over: the frames finished, and the first id a live source uses."""
         with self._lock:
-            return {"done": sorted(self.done), "next": max(self.done, default=-1) + 1 + window}
+            last = max(self.finished, default=self.finished_below - 1)
+            return {"below": self.finished_below, "done": sorted(self.finished), "next": last + 1 + window}
 
     def replay_to_sink(self, session: zenoh.Session) -> int:
         """Publish again the results the sink has not printed (and the end of stream); how many."""

@@ -99,7 +99,6 @@ class FrameWindow:
     def __init__(self, node: Node, extractors: int, size: int, timeout_s: float):
         self.node, self.extractors, self.size, self.timeout_s = node, extractors, size, timeout_s
         self.inflight: dict[int, list] = {}  # frame id -> [Frame or None (cannot be sent again), sent at, sends]
-        self.done: set[int] = set()
         self._events: list[StageRestarted] = []
         self._cv = threading.Condition()
 
@@ -109,7 +108,6 @@ class FrameWindow:
         except MessageError:
             return
         with self._cv:
-            self.done.add(frame_id)
             self.inflight.pop(frame_id, None)
             self._cv.notify_all()
 
@@ -131,7 +129,6 @@ class FrameWindow:
     def drop(self, frame_id: int, name: str, reason: str) -> None:
         with self._cv:
             self.inflight.pop(frame_id, None)
-            self.done.add(frame_id)
         self.node.put(self.node.topics.dropped, FrameDropped(frame_id, name, "source", reason))
 
     def expect(self, frame_id: int) -> None:
@@ -183,14 +180,14 @@ def read_frames(spec: NodeSpec, mailbox: queue.Queue, live: bool, window: FrameW
     fps = float(options.get("live_fps") or 0)
     limit = int(options.get("frames") or 0)
     resume = options.get("resume") or {}
-    skip = set(resume.get("done", []))
+    finished_below, skip = int(resume.get("below", 0)), set(resume.get("done", []))
     frame_id = int(resume.get("next", 0)) if live else 0
     try:
         for name, encoding, data, shape in frames(options["source"]):
             if limit and frame_id >= limit or not window.node.running:
                 break
             now = time.time()
-            if live or frame_id not in skip:
+            if live or not (frame_id < finished_below or frame_id in skip):
                 frame = Frame(frame_id, name, encoding, data, shape, "uint8", {"source": [now, now]})
                 if not live:
                     while window.node.running:
@@ -224,7 +221,7 @@ def run(spec: NodeSpec) -> None:
     resume = spec.options.get("resume") or {}
     if live:
         done = set(resume.get("done", []))
-        for frame_id in range(int(resume.get("next", 0))):
+        for frame_id in range(int(resume.get("below", 0)), int(resume.get("next", 0))):
             if frame_id not in done:
                 window.expect(frame_id)
     node.announce()
