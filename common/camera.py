@@ -70,12 +70,16 @@ def load_camera(path: str | Path) -> Camera:
         raise CameraError(f"camera file {path}: expected a camera_info mapping")
     matrix = doc.get("camera_matrix")
     data = matrix.get("data") if isinstance(matrix, dict) else None
-    if not isinstance(data, list) or len(data) != 9:
+    if not isinstance(data, list):
         raise CameraError(f"camera file {path}: missing field camera_matrix.data (9 numbers)")
+    if len(data) != 9:
+        raise CameraError(f"camera file {path}: camera_matrix.data has {len(data)} numbers, expected 9")
+    dist_field = doc.get("distortion_coefficients")
+    if dist_field is not None and not (isinstance(dist_field, dict) and isinstance(dist_field.get("data"), list)):
+        raise CameraError(f"camera file {path}: missing field distortion_coefficients.data (a list of numbers)")
     try:
         k = [float(v) for v in data]
-        dist_field = doc.get("distortion_coefficients") or {}
-        dist = tuple(float(v) for v in (dist_field.get("data") or []))
+        dist = tuple(float(v) for v in (dist_field or {}).get("data", []))
         width, height = int(doc.get("image_width", 0)), int(doc.get("image_height", 0))
     except (TypeError, ValueError, AttributeError):
         raise CameraError(f"camera file {path}: non-numeric camera_matrix, distortion or image size") from None

@@ -1,6 +1,11 @@
 """Step 1, feature extraction: SIFT keypoints and descriptors of a grayscale image."""
 from __future__ import annotations
 
+import os
+import re
+import sys
+import tempfile
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -51,10 +56,34 @@ def decode_image(data: bytes, name: str = "image") -> np.ndarray:
     """Decode JPEG/PNG bytes to a BGR image; raises ImageError naming ``name`` when they do not decode."""
     if not data:
         raise ImageError(f"{name}: empty file")
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    image, said = _imdecode_quietly(data)
     if image is None:
-        raise ImageError(f"{name}: not a decodable image")
+        raise ImageError(f"{name}: not a decodable image" + (f" ({said})" if said else ""))
+    if said:  # decoded, but the codec found the data corrupt or cut short (e.g. the rest of a JPEG left grey)
+        raise ImageError(f"{name}: corrupt image data ({said})")
     return image
+
+
+_DECODE_LOCK = threading.Lock()
+
+
+def _imdecode_quietly(data: bytes) -> tuple[np.ndarray | None, str]:
+    """cv2.imdecode, with what the codecs write to stderr while decoding (libjpeg's "Corrupt JPEG data"
+    warnings, libpng's errors, OpenCV's own log lines) captured instead and returned as one line, so that a
+    bad image is reported once, by its caller, naming it."""
+    with _DECODE_LOCK, tempfile.TemporaryFile() as captured:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        try:
+            os.dup2(captured.fileno(), 2)
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read().decode("utf-8", "replace")
+    lines = [re.sub(r"^\[\w+:[\d@.]+\] global \S+ ", "", line.strip()) for line in text.splitlines() if line.strip()]
+    return image, "; ".join(lines)[:300]
 
 
 def read_image(path: str) -> np.ndarray:

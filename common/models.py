@@ -149,6 +149,10 @@ def read_native_model(path: str | Path) -> Model:
                 or arrays["descriptors"].shape[1] != 128:
             raise ValueError(f"descriptors must be (N, 128) uint8, got {arrays['descriptors'].shape} "
                              f"{arrays['descriptors'].dtype}")
+        points = arrays["points"]
+        if points.dtype.kind not in "fiu" or points.ndim != 2 or points.shape[1] != 3 \
+                or not np.all(np.isfinite(points)):
+            raise ValueError(f"points must be (N, 3) finite numbers, got {points.shape} {points.dtype}")
         return Model(str(arrays["name"]), arrays["points"], arrays["descriptors"], arrays["bbox"])
     except ValueError as exc:
         raise ModelError(f"model file {path}: {exc}") from None

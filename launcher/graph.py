@@ -44,7 +44,8 @@ STAGE_MODULES = {"source": "stages.source", "extraction": "stages.extraction", "
 
 
 def log(text: str) -> None:
-    print(f"moped: {text}", file=sys.stderr, flush=True)
+    sys.stderr.write(f"moped: {text}\n")  # one write: lines of processes sharing stderr never mix
+    sys.stderr.flush()
 
 
 def free_endpoint(endpoint: str) -> str:
@@ -214,8 +215,10 @@ class FrameProgress:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         try:
             msg = decode(payload, key, self._expect.get(key))
-        except MessageError:
-            return  # the stages that consume these log it
+        except MessageError as exc:
+            if key == self.topics.printed:  # the launcher is its only reader
+                log(f"dropped a message: {exc}")
+            return  # the stages that consume the others log it
         with self._lock:
             if isinstance(msg, SinkProgress):
                 self.printed = max(self.printed, msg.next_frame)

@@ -17,7 +17,8 @@ from stages.node import session_config
 
 
 def log(text: str) -> None:
-    print(f"moped: {text}", file=sys.stderr, flush=True)
+    sys.stderr.write(f"moped: {text}\n")
+    sys.stderr.flush()
 
 
 def models_by_name(path: str) -> dict:

@@ -11,9 +11,16 @@ import numpy as np
 def frame_image(frame: Frame) -> np.ndarray:
     """The decoded pixels of a Frame message."""
     if frame.encoding == "raw":
-        if frame.dtype != "uint8" or len(frame.data) != int(np.prod(frame.shape)) or len(frame.shape) not in (2, 3):
-            raise ImageError(f"{frame.name}: raw pixels do not fill shape {frame.shape} of {frame.dtype}")
-        return np.frombuffer(frame.data, dtype=np.uint8).reshape(frame.shape)
+        shape = frame.shape
+        if len(shape) not in (2, 3) or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0
+                                                for s in shape):
+            raise ImageError(f"{frame.name}: raw image shape {shape} is not (height, width[, channels]) "
+                             f"of positive integers")
+        if frame.dtype != "uint8":
+            raise ImageError(f"{frame.name}: raw pixels of {frame.dtype}, expected uint8")
+        if len(frame.data) != int(np.prod(shape, dtype=np.int64)):
+            raise ImageError(f"{frame.name}: {len(frame.data)} bytes of raw pixels do not fill shape {shape}")
+        return np.frombuffer(frame.data, dtype=np.uint8).reshape(shape)
     return decode_image(frame.data, frame.name)
 
 
@@ -27,12 +34,13 @@ def run(spec: NodeSpec) -> None:
         start = time.time()
         t0 = time.perf_counter()
         try:
-            image = frame_image(frame)
+            gray = to_gray(frame_image(frame))
         except (ImageError, ValueError) as exc:
-            log(spec.node, f"frame {frame.frame_id}: {exc}")
-            node.put(node.topics.dropped, FrameDropped(frame.frame_id, frame.name, "extraction", str(exc)))
+            reason = str(exc) if str(exc).startswith(f"{frame.name}:") else f"{frame.name}: {exc}"
+            log(spec.node, f"frame {frame.frame_id}: {reason}")
+            node.put(node.topics.dropped, FrameDropped(frame.frame_id, frame.name, "extraction", reason))
             return
-        features = extract_features(to_gray(image), config.extraction, camera)
+        features = extract_features(gray, config.extraction, camera)
         ms = (time.perf_counter() - t0) * 1000
         node.put(node.topics.features(frame.frame_id % matchers),
                  FeaturesMsg(frame.frame_id, frame.name, features.xy, features.descriptors, {"extract": ms},

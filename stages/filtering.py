@@ -5,14 +5,12 @@ from common.merging import filter_poses
 from common.messages import DetectionData, Detections, stamp
 from common.models import load_database
 from common.pipeline import to_detections
-from stages.node import Node, NodeSpec, PassCollector, log, matches_from, stage_main
+from stages.node import Node, NodeSpec, PassCollector, matches_from, stage_main
 
 
 def run(spec: NodeSpec) -> None:
     config, camera = spec.detector_config(), spec.camera_model()
-    db, errors = load_database(spec.models)
-    for line in errors:
-        log(spec.node, line)
+    db, _ = load_database(spec.models)  # its faulty files are logged by the matching stage
     corners = [m.bbox_corners() for m in db.models]
     node = Node(spec)
     collector = PassCollector(node, "fine")

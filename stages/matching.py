@@ -11,7 +11,7 @@ from stages.node import Node, NodeSpec, log, stage_main
 def run(spec: NodeSpec) -> None:
     config = spec.detector_config()
     db, errors = load_database(spec.models)
-    for line in errors:
+    for line in errors if spec.replica == 0 else []:  # once per graph
         log(spec.node, line)
     index = MatchIndex(db, config.matching)
     node = Node(spec)

@@ -30,7 +30,8 @@ import zenoh
 from common.access import login
 from common.camera import Camera
 from common.config import DetectorConfig
-from common.messages import ClusterData, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode, encode
+from common.messages import (ClusterData, FrameDropped, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode,
+                             encode)
 from common.scheduler import assign_clusters
 from common.topics import Topics
 
@@ -72,7 +73,8 @@ def session_config(mode: str, listen: list[str] = (), connect: list[str] = (),
 
 
 def log(node: str, text: str) -> None:
-    print(f"moped[{node}]: {text}", file=sys.stderr, flush=True)
+    sys.stderr.write(f"moped[{node}]: {text}\n")  # one write: lines of processes sharing stderr never mix
+    sys.stderr.flush()
 
 
 @dataclass
@@ -170,12 +172,19 @@ class Node:
                     topic, data, expect = self.inbox.get(timeout=0.2)
                 except queue.Empty:
                     continue
+                message = None
                 try:
-                    handler(topic, decode(data, topic, expect))
+                    message = decode(data, topic, expect)
+                    handler(topic, message)
                 except MessageError as exc:
                     log(self.spec.node, f"dropped a message: {exc}")
                 except Exception as exc:  # a stage must survive any single bad input
-                    log(self.spec.node, f"topic {topic}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+                    fault = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+                    log(self.spec.node, f"topic {topic}: {fault}")
+                    frame_id = getattr(message, "frame_id", -1)
+                    if isinstance(frame_id, int) and frame_id >= 0:  # the frame will not complete: say so
+                        self.put(self.topics.dropped, FrameDropped(frame_id, getattr(message, "name", ""),
+                                                                   self.spec.stage, fault))
         finally:
             self.close()
 
