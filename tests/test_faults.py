@@ -52,6 +52,19 @@ def stage_pid(endpoint, node, timeout=60):
     raise AssertionError(f"no process for {node}")
 
 
+def signal_when_given_work(session, worker, pid, sig):
+    """Send ``sig`` to ``pid`` the moment a coarse plan gives ``worker`` clusters (before its work is sent);
+    returns the Event set then."""
+    given = threading.Event()
+
+    def on_plan(sample):
+        if decode(sample.payload.to_bytes()).assignment.get(worker) and not given.is_set():
+            os.kill(pid, sig)
+            given.set()
+    session.declare_subscriber("moped/plan/coarse", on_plan)
+    return given
+
+
 def by_image(results, reference, images):
     """The in-process reference of each printed result, found by its image's name."""
     want = {str(p): ref for p, ref in zip(images, reference)}
@@ -67,15 +80,8 @@ def test_a_worker_killed_mid_run_has_its_clusters_reassigned_and_every_frame_com
     # Kill it as soon as it is given clusters (the plan names them before the work is sent): they stay
     # unanswered, its token goes with it, and they must go to the other worker.
     session = zenoh.open(session_config("client", connect=[endpoint]))
-    given = threading.Event()
-
-    def on_plan(sample):
-        if decode(sample.payload.to_bytes()).assignment.get("coarse.0") and not given.is_set():
-            os.kill(victim, signal.SIGKILL)
-            given.set()
     try:
-        session.declare_subscriber("moped/plan/coarse", on_plan)
-        assert given.wait(120), "".join(launch.stderr)
+        assert signal_when_given_work(session, "coarse.0", victim, signal.SIGKILL).wait(120), "".join(launch.stderr)
         results = launch.results()
     finally:
         session.close()
@@ -96,15 +102,8 @@ def test_a_hung_worker_with_a_live_token_has_its_clusters_reassigned_after_the_d
     endpoint = launch.wait_listening()
     victim = stage_pid(endpoint, "coarse.0")
     session = zenoh.open(session_config("client", connect=[endpoint]))
-    given = threading.Event()
-
-    def on_plan(sample):
-        if decode(sample.payload.to_bytes()).assignment.get("coarse.0") and not given.is_set():
-            os.kill(victim, signal.SIGSTOP)
-            given.set()
     try:
-        session.declare_subscriber("moped/plan/coarse", on_plan)
-        assert given.wait(120), "".join(launch.stderr)
+        assert signal_when_given_work(session, "coarse.0", victim, signal.SIGSTOP).wait(120), "".join(launch.stderr)
         results = launch.results()
     finally:
         session.close()
