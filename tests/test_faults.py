@@ -170,3 +170,4 @@ def test_a_live_source_faster_than_the_graph_drops_older_frames_and_the_newest_w
     assert dropped and set(dropped.values()) == {"graph busy: a newer frame came first"}
     assert printed[-1] == len(images) - 1  # the newest frame is never the one dropped
     assert_same(results, by_image(results, in_process(demo.models, demo.camera, images), images))
+    print(f"live source at 200 fps: {len(images)} frames, {len(results)} completed, {len(dropped)} dropped")
