@@ -363,16 +363,16 @@ def cmd_launch(args) -> int:
                                         ("--source", source)) if value is None]
     if missing:
         fail(f"launch needs {', '.join(missing)} (or none of them, for the embedded demo)")
+    from stages.source import SourceError, check_source
+    try:
+        check_source(source)
+    except SourceError as exc:
+        fail(str(exc))
     from common.models import ModelError, load_database
     try:
         if not load_database(str(models))[0].models:  # its faulty files are logged by the matching stage
             fail(f"model database {models}: no loadable models")
     except ModelError as exc:
-        fail(str(exc))
-    from stages.source import SourceError, check_source
-    try:
-        check_source(source)
-    except SourceError as exc:
         fail(str(exc))
     overrides = {**flow.config, **parse_set_options(args.set)}
     if args.seed is not None:
