@@ -42,6 +42,7 @@ def run(repeats: int) -> str:
 
     sift, full, steps = [], [], collections.defaultdict(list)
     found = {}
+    load_before = os.getloadavg()[0]
     for r in range(repeats):
         for name, gray in images.items():
             progress(f"round {r + 1}/{repeats} {name}")
@@ -54,6 +55,7 @@ def run(repeats: int) -> str:
             for step, ms in result.timings_ms.items():
                 steps[step].append(ms)
             found[name] = sorted(o.model for o in result.objects)
+    load_after = os.getloadavg()[0]
 
     modes = {}
     features = {name: extract_features(gray, config.extraction, camera) for name, gray in images.items()}
@@ -79,7 +81,8 @@ def run(repeats: int) -> str:
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, OpenCV {cv2.__version__}, "
         f"OpenCV threads {cv2.getNumThreads()}; {len(images)} frames x {repeats} rounds; "
-        f"database {len(db.models)} models, {len(db.descriptors)} features.",
+        f"database {len(db.models)} models, {len(db.descriptors)} features. Load average (1 min) before / after "
+        f"the timed rounds: {load_before:.2f} / {load_after:.2f} (other work on the machine slows both columns).",
         "",
         "| measure | median ms |",
         "|---|---|",

@@ -42,27 +42,50 @@ def mean_shift(points: np.ndarray, radius: float, merge_radius: float, max_itera
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) == 0:
         return np.zeros(0, np.int64)
-    cells, inverse = np.unique(np.floor(pts / (radius / 4.0)).astype(np.int64), axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    counts = np.bincount(inverse, minlength=len(cells)).astype(np.float64)
-    modes = np.stack([np.bincount(inverse, pts[:, d], len(cells)) for d in range(2)], axis=1) / counts[:, None]
+    cell = np.floor(pts / (radius / 4.0)).astype(np.int64)
+    cell -= cell.min(axis=0)
+    # One key per cell, in (x, y) lexicographic order, like np.unique over rows but much cheaper.
+    _, inverse = np.unique(cell[:, 0] * (cell[:, 1].max() + 1) + cell[:, 1], return_inverse=True)
+    counts = np.bincount(inverse).astype(np.float64)
+    modes = np.stack([np.bincount(inverse, pts[:, d]) for d in range(2)], axis=1) / counts[:, None]
+    window = _window(pts, radius)
+    homogeneous = np.hstack([pts, np.ones((len(pts), 1))])
     active = np.arange(len(modes))
-    r2 = radius * radius
     for _ in range(max_iterations):
         m = modes[active]
-        w = (_sq_dists(m, pts) <= r2).astype(np.float64)
-        new = (w @ pts) / np.maximum(w.sum(axis=1), 1.0)[:, None]
-        moved = np.sum((new - m) ** 2, axis=1) > tol * tol
+        sums = window(m).astype(np.float64) @ homogeneous  # per seed: sum of x, sum of y, count
+        new = sums[:, :2] / np.maximum(sums[:, 2:], 1.0)
+        step = new - m
+        moved = np.einsum("ij,ij->i", step, step) > tol * tol
         modes[active] = new
         active = active[moved]
         if len(active) == 0:
             break
-    density = (_sq_dists(modes, pts) <= r2).sum(axis=1)
-    centres: list[np.ndarray] = []
-    for i in np.lexsort((np.arange(len(modes)), -density)):
-        if not centres or np.min(np.sum((np.array(centres) - modes[i]) ** 2, axis=1)) > merge_radius ** 2:
-            centres.append(modes[i])
-    return np.argmin(_sq_dists(pts, np.array(centres)), axis=1)
+    density = np.count_nonzero(window(modes), axis=1)
+    order = np.lexsort((np.arange(len(modes)), -density))
+    ranked = modes[order]
+    near = np.sum((ranked[:, None, :] - ranked[None, :, :]) ** 2, axis=2) <= merge_radius ** 2
+    taken = np.zeros(len(order), bool)
+    centres = []
+    for j in range(len(order)):  # densest first; a mode near an accepted centre is merged into it
+        if not taken[j]:
+            centres.append(j)
+            taken |= near[j]
+    return np.argmin(_sq_dists(pts, ranked[centres]), axis=1)
+
+
+def _window(pts: np.ndarray, radius: float):
+    """A function of seeds (S, 2) giving which of ``pts`` lie within ``radius`` of each: (S, N) bool.
+
+    |s - p|^2 <= r^2 is tested as 2 s.p - |p|^2 >= |s|^2 - r^2, one matrix product with the lifted points.
+    """
+    lifted = np.vstack([2.0 * pts.T, -np.einsum("ij,ij->i", pts, pts)])
+
+    def within(seeds: np.ndarray) -> np.ndarray:
+        g = np.hstack([seeds, np.ones((len(seeds), 1))]) @ lifted
+        return g >= (np.einsum("ij,ij->i", seeds, seeds) - radius * radius)[:, None]
+
+    return within
 
 
 def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -61,6 +61,38 @@ def test_mean_shift_separates_two_known_blobs():
     assert labels[0] != labels[60]
 
 
+def _reference_mean_shift(points, radius, merge_radius, max_iterations=100, tol=0.5):
+    """The flat-kernel mean shift of ``mean_shift``'s docstring, one seed and one point at a time."""
+    cells = {}
+    for p in points:
+        cells.setdefault(tuple(np.floor(p / (radius / 4.0)).astype(int)), []).append(p)
+    modes = []
+    for key in sorted(cells):
+        mode = np.mean(cells[key], axis=0)
+        for _ in range(max_iterations):
+            new = np.mean([p for p in points if np.sum((p - mode) ** 2) <= radius ** 2], axis=0)
+            moved = np.sum((new - mode) ** 2) > tol * tol
+            mode = new
+            if not moved:
+                break
+        modes.append(mode)
+    density = [sum(np.sum((p - m) ** 2) <= radius ** 2 for p in points) for m in modes]
+    centres = []
+    for i in sorted(range(len(modes)), key=lambda i: (-density[i], i)):
+        if all(np.sum((c - modes[i]) ** 2) > merge_radius ** 2 for c in centres):
+            centres.append(modes[i])
+    return np.array([np.argmin([np.sum((p - c) ** 2) for c in centres]) for p in points])
+
+
+def test_mean_shift_labels_equal_a_one_point_at_a_time_reference():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        blobs = [rng.normal(rng.uniform(0, 1200, 2), rng.uniform(5, 120), (int(rng.integers(1, 60)), 2))
+                 for _ in range(int(rng.integers(1, 4)))]
+        points = np.vstack(blobs)
+        np.testing.assert_array_equal(mean_shift(points, 200, 20), _reference_mean_shift(points, 200, 20))
+
+
 def test_cluster_matches_drops_small_clusters_and_keeps_models_apart():
     rng = np.random.default_rng(1)
     xy = np.vstack([rng.normal([300, 300], 10, (20, 2)), rng.normal([300, 300], 10, (20, 2)),
