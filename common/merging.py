@@ -105,16 +105,31 @@ def drop_explained(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray
     return kept
 
 
+def drop_shared(matches: Matches, hypotheses: list[Hypothesis], min_points: int) -> list[Hypothesis]:
+    """Drop a hypothesis left with fewer than ``min_points`` image features of its own once every stronger
+    hypothesis (of any model) has claimed its features: one image feature shows one object, so a weak
+    object supported by the features of a stronger one is a look-alike of it, not a second object."""
+    claimed = np.zeros(0, np.int64)
+    kept = []
+    for h in sorted(hypotheses, key=lambda h: -h.score):
+        features = np.unique(matches.query[h.support])
+        if np.count_nonzero(~np.isin(features, claimed)) >= min_points:
+            kept.append(h)
+            claimed = np.union1d(claimed, features)
+    return [h for h in hypotheses if any(h is k for k in kept)]
+
+
 def filter_poses(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,
                  config: MergeConfig, corners: list[np.ndarray] | None = None) -> list[Hypothesis]:
-    """Step 7: the final objects, after duplicate hypotheses of one instance are merged away; given the
-    models' bounding-box ``corners``, hypotheses whose support covers too little of their silhouette, or lies
-    inside a stronger one's silhouette, are dropped too."""
+    """Step 7: the final objects, after duplicate hypotheses of one instance are merged away and look-alikes
+    living on a stronger object's image features are dropped; given the models' bounding-box ``corners``,
+    hypotheses whose support covers too little of their silhouette, or lies inside a stronger one's
+    silhouette, are dropped too."""
     final = assign_matches(matches, hypotheses, K, config)
-    if corners is None:
-        return final
-    final = [h for h in final
-             if coverage(K, h, corners[h.model], matches.xy[h.support].astype(np.float64)) >= config.min_coverage]
-    if config.max_inside >= 1.0:
+    if corners is not None:
+        final = [h for h in final
+                 if coverage(K, h, corners[h.model], matches.xy[h.support].astype(np.float64)) >= config.min_coverage]
+    final = drop_shared(matches, final, config.min_points)
+    if corners is None or config.max_inside >= 1.0:
         return final
     return drop_explained(matches, final, K, corners, config.max_inside)

@@ -69,8 +69,9 @@ def test_published_example_poses_on_image_0002_within_5mm(detections):
 
 def test_every_original_detection_is_found_unless_explained(detections):
     """Each object the original C++ library reported is found at the same place (within 5 cm: weak detections of the small cylinder and the juice box differ most in depth), except the
-    explained ORIGINAL_ONLY; every one of ours the original did not report is a partly hidden instance
-    allowed by AT_MOST (checked above)."""
+    explained ORIGINAL_ONLY, which may be found or not (the hidden kettle is, with some RANSAC seeds);
+    every one of ours the original did not report is a partly hidden instance allowed by AT_MOST (checked
+    above)."""
     unmatched = set()
     for image, objects in read_original_detections().items():
         ours = list(range(len(detections[image])))
@@ -81,7 +82,7 @@ def test_every_original_detection_is_found_unless_explained(detections):
                 ours.remove(near[0])
             else:
                 unmatched.add((image, model, tuple(round(v, 2) for v in t)))
-    assert unmatched == ORIGINAL_ONLY
+    assert unmatched <= ORIGINAL_ONLY
 
 
 def test_detect_cli_json_lines_and_a_corrupt_image(tmp_path):

@@ -10,7 +10,7 @@ from common.features import Features
 from common.geometry import (matrix_to_quaternion, quaternion_to_matrix, rotation_angle_deg, rvec_to_matrix,
                              project_points)
 from common.matching import MatchIndex, Matches, match_features
-from common.merging import assign_matches, filter_poses
+from common.merging import assign_matches, drop_shared, filter_poses
 from common.models import Model, ModelDatabase
 from common.pipeline import Detector
 from common.pose import Hypothesis
@@ -47,9 +47,10 @@ def test_identity_rotation_shows_the_card_upright_facing_the_camera(cards):
     assert np.all(z > 0) and lo[0] < 320 and lo[1] < 240
     image = render_scene(CAMERA.K, (640, 480), [CardPlacement(textures[0], 0.2, np.zeros(3),
                                                               np.array([0.0, 0.0, 0.5]))], seed=1)
-    found = Detector(db, CAMERA).detect(image).objects
-    assert [o.model for o in found] == ["card0"]
-    assert rotation_angle_deg(rvec_to_matrix(found[0].rvec), np.eye(3)) < 0.5
+    for seed in range(5):  # and no look-alike of another card on its features, whatever the RANSAC samples
+        found = Detector(db, CAMERA, DetectorConfig(seed=seed)).detect(image).objects
+        assert [o.model for o in found] == ["card0"], seed
+        assert rotation_angle_deg(rvec_to_matrix(found[0].rvec), np.eye(3)) < 0.5
 
 
 def test_mean_shift_separates_two_known_blobs():
@@ -181,6 +182,21 @@ def test_pose_filter_merges_two_hypotheses_of_one_instance():
     assert len(merged) == 1
     assert sorted(merged[0].support) == list(range(60))
     np.testing.assert_allclose(merged[0].tvec, tvec)
+
+
+def test_a_look_alike_living_on_a_stronger_objects_features_is_dropped_and_a_separate_one_kept():
+    # The same 30 image features matched to model 0 (the object there) and to model 1 (a look-alike), and 20
+    # more features matched to model 1 alone elsewhere in the image (a second, real object).
+    xyz = _card_matches(0, 30)
+    uv, _ = project_points(CAMERA.K, np.zeros(3), np.array([0.0, 0.0, 0.5]), xyz)
+    query = np.concatenate([np.arange(30), np.arange(30), np.arange(30, 50)]).astype(np.int32)
+    model = np.repeat(np.array([0, 1, 1], np.int32), [30, 30, 20])
+    matches = Matches(query, np.arange(80), model, np.vstack([uv, uv, uv[:20] + 200]).astype(np.float32),
+                      np.vstack([xyz, xyz, xyz[:20]]))
+    strong = Hypothesis(0, np.zeros(3), np.zeros(3), np.arange(30), 30.0)
+    look_alike = Hypothesis(1, np.zeros(3), np.zeros(3), np.arange(30, 60), 12.0)
+    separate = Hypothesis(1, np.zeros(3), np.zeros(3), np.arange(60, 80), 10.0)
+    assert drop_shared(matches, [strong, look_alike, separate], min_points=5) == [strong, separate]
 
 
 def test_assignment_keeps_two_separate_instances():
