@@ -52,17 +52,24 @@ def stage_pid(endpoint, node, timeout=60):
     raise AssertionError(f"no process for {node}")
 
 
-def signal_when_given_work(session, worker, pid, sig):
-    """Send ``sig`` to ``pid`` the moment a coarse plan gives ``worker`` clusters (before its work is sent);
-    returns the Event set then."""
+def results_with_worker_signalled(launch, worker, sig):
+    """The run's results, ``sig`` sent to ``worker`` the moment a coarse plan gives it clusters (before
+    its work is sent)."""
+    endpoint = launch.wait_listening()
+    victim = stage_pid(endpoint, worker)
     given = threading.Event()
 
     def on_plan(sample):
         if decode(sample.payload.to_bytes()).assignment.get(worker) and not given.is_set():
-            os.kill(pid, sig)
+            os.kill(victim, sig)
             given.set()
-    session.declare_subscriber("moped/plan/coarse", on_plan)
-    return given
+    session = zenoh.open(session_config("client", connect=[endpoint]))
+    try:
+        session.declare_subscriber("moped/plan/coarse", on_plan)
+        assert given.wait(120), "".join(launch.stderr)
+        return launch.results()
+    finally:
+        session.close()
 
 
 def by_image(results, reference, images):
@@ -75,16 +82,9 @@ def by_image(results, reference, images):
 def test_a_worker_killed_mid_run_has_its_clusters_reassigned_and_every_frame_completes(tmp_path):
     images = repeated(sorted(IMAGES.glob("*.jpg")), 3, tmp_path)
     launch = Launch("--models", str(MODELS), "--camera", str(CAMERA), "--source", f"images:{tmp_path}")
-    endpoint = launch.wait_listening()
-    victim = stage_pid(endpoint, "coarse.0")
-    # Kill it as soon as it is given clusters (the plan names them before the work is sent): they stay
-    # unanswered, its token goes with it, and they must go to the other worker.
-    session = zenoh.open(session_config("client", connect=[endpoint]))
-    try:
-        assert signal_when_given_work(session, "coarse.0", victim, signal.SIGKILL).wait(120), "".join(launch.stderr)
-        results = launch.results()
-    finally:
-        session.close()
+    # Killed as soon as it is given clusters: they stay unanswered, its token goes with it, and they must
+    # go to the other worker.
+    results = results_with_worker_signalled(launch, "coarse.0", signal.SIGKILL)
     assert_same(results, in_process(MODELS, load_camera(CAMERA), images))
     assert any("stage coarse.0 died (signal 9)" in line for line in launch.stderr)
     assert any("worker coarse.0 left" in line and "reassigned to coarse.1" in line for line in launch.stderr), \
@@ -99,14 +99,7 @@ def test_a_hung_worker_with_a_live_token_has_its_clusters_reassigned_after_the_d
     images = repeated(sorted(demo.images.iterdir()), 3, tmp_path / "in")
     launch = Launch(dataflow_with(tmp_path, coarse={"timeout_s": 1}), "--models", str(demo.models),
                     "--intrinsics", "700,700,320,240", "--source", f"images:{tmp_path / 'in'}")
-    endpoint = launch.wait_listening()
-    victim = stage_pid(endpoint, "coarse.0")
-    session = zenoh.open(session_config("client", connect=[endpoint]))
-    try:
-        assert signal_when_given_work(session, "coarse.0", victim, signal.SIGSTOP).wait(120), "".join(launch.stderr)
-        results = launch.results()
-    finally:
-        session.close()
+    results = results_with_worker_signalled(launch, "coarse.0", signal.SIGSTOP)
     assert_same(results, in_process(demo.models, demo.camera, images))
     late = [line for line in launch.stderr if "worker coarse.0 gave no result in 1 s" in line]
     assert late and all("reassigned to coarse.1" in line for line in late), "".join(launch.stderr)
