@@ -50,7 +50,7 @@ def time_matching(db: ModelDatabase, features: list, repeats: int) -> dict:
     out = {}
     for mode in MODES:
         t0 = time.perf_counter()
-        index = MatchIndex(db, MatchingConfig(mode=mode))
+        index = MatchIndex(db, MatchingConfig(mode=mode, index="kdtree"))  # the FLANN columns, as measured
         build = (time.perf_counter() - t0) * 1000
         match_features(features[0], index)  # warm-up: first-call costs (kernel launch, caches)
         times, matches = [], []

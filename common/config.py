@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 MATCHER_MODES = ("moped", "simple", "posesec", "brute", "opencl")
+SEARCH_INDEXES = ("hnsw", "kdtree")
 
 
 class ConfigError(ValueError):
@@ -30,15 +31,23 @@ class ExtractionConfig:
 class MatchingConfig:
     """Feature matching (paper section V-B).
 
-    ``mode``: ``moped`` (one kd-tree over all models, k-ANN, per-model ratio test), ``simple`` (one tree,
-    2-NN), ``posesec`` (one tree per model, 2-NN each), ``brute`` (exact, per model) or ``opencl`` (``brute``
-    on an OpenCL device: ``opencl_device`` is an index or a name substring, empty for the first GPU, else
-    the first device).
+    ``mode``: ``moped`` (one index over all models, k-ANN, per-model ratio test), ``simple`` (one index,
+    2-NN), ``posesec`` (one kd-tree per model, 2-NN each), ``brute`` (exact, per model) or ``opencl``
+    (``brute`` on an OpenCL device: ``opencl_device`` is an index or a name substring, empty for the first
+    GPU, else the first device).
+    ``index``: the approximate search behind ``moped`` and ``simple``: ``hnsw`` (a navigable small-world
+    graph, faiss; ``hnsw_m`` links per node, ``hnsw_ef_build`` / ``hnsw_ef`` candidates kept while building
+    / searching) or ``kdtree`` (the paper's randomised kd-trees, FLANN; ``trees``, ``checks``, which
+    ``posesec`` uses too).
     ``ratio`` bounds the *squared* distance ratio d1^2 / d2^2, as the original does.
     """
     mode: str = "moped"
+    index: str = "hnsw"
     k: int = 4
     ratio: float = 0.8
+    hnsw_m: int = 16
+    hnsw_ef_build: int = 80
+    hnsw_ef: int = 16
     trees: int = 4
     checks: int = 64
     threads: int = 2
@@ -134,6 +143,8 @@ class DetectorConfig:
         config = dataclasses.replace(self, **changes)
         if config.matching.mode not in MATCHER_MODES:
             raise ConfigError(f"unknown matcher mode '{config.matching.mode}' (choose from {', '.join(MATCHER_MODES)})")
+        if config.matching.index not in SEARCH_INDEXES:
+            raise ConfigError(f"unknown matching index '{config.matching.index}' (choose from {', '.join(SEARCH_INDEXES)})")
         return config
 
     def to_dict(self) -> dict[str, Any]:

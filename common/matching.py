@@ -2,23 +2,30 @@
 
 Five modes, four as compared in the paper (section V-B, Fig. 5, Table II):
 
-- ``moped``: one kd-tree over every model's features, k-ANN; for each model among the k neighbours, the
+- ``moped``: one search index over every model's features, k-ANN; for each model among the k neighbours, the
   ratio test between its two nearest neighbours, or, when only one of the k is of that model, between that
   one and the next neighbour in the list. k = 2 is ``simple``; k = infinity is ``posesec``.
-- ``simple``: one kd-tree, 2-NN, ratio test whatever the models of the two neighbours.
+- ``simple``: one index, 2-NN, ratio test whatever the models of the two neighbours.
 - ``posesec``: one kd-tree per model, 2-NN in each, ratio test per model (POSESEQ's matcher).
 - ``brute``: exact 2-NN per model by dense dot products (the paper's GPU matcher, on the CPU).
 - ``opencl``: the same exact 2-NN per model on an OpenCL device (``common/opencl_matching.py``), the same
   matches as ``brute``; ``brute`` itself when no OpenCL device is found.
 
+The index behind ``moped`` and ``simple`` is an HNSW graph (faiss) by default, or the paper's randomised
+kd-trees (FLANN, ``matching.index=kdtree``): at the same cost the graph finds the exact nearest neighbour
+for ~96% of the queries against the kd-trees' ~55%, and the weak instances' true matches with it (README,
+"Matching").
+
 Distances are squared Euclidean between unit descriptors; a match passes when d1^2 / d2^2 < ``ratio``.
 """
 from __future__ import annotations
 
+import hashlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
+import faiss
 import numpy as np
 
 from .config import MatchingConfig
@@ -49,8 +56,9 @@ class Matches:
 class MatchIndex:
     """Search structures over one database, built once (a kd-tree build costs ~85 ms at 20k features).
 
-    FLANN's randomised kd-trees draw from OpenCV's RNG: it is seeded before each build so that every
-    process builds the same trees for the same database and finds the same neighbours.
+    Every process builds the same structure for the same database, so finds the same neighbours: FLANN's
+    randomised kd-trees draw from OpenCV's RNG, seeded before each build; the HNSW graph is built on one
+    thread from faiss' fixed level seed (a build on several threads inserts in a racy order).
     """
 
     def __init__(self, db: ModelDatabase, config: MatchingConfig):
@@ -58,13 +66,16 @@ class MatchIndex:
         self.config = config
         self._pool = ThreadPoolExecutor(max(1, config.threads)) if config.threads > 1 else None
         if config.mode in ("moped", "simple") and len(db.descriptors):
-            self._tree = self._build(db.descriptors)
+            if config.index == "hnsw":
+                self._rows, self._inv_rows = integer_rows(_database_rows(db))
+                self._graph = _hnsw_graph(self._rows, config.hnsw_m, config.hnsw_ef_build)
+            else:
+                self._tree = self._build(db.descriptors)
         elif config.mode == "posesec":
             self._trees = [self._build(db.descriptors[a:b]) if b - a >= 2 else None
                            for a, b in zip(db.offsets[:-1], db.offsets[1:])]
         elif config.mode in ("brute", "opencl"):
-            self._rows, self._inv_rows = integer_rows(
-                np.concatenate([m.descriptors for m in db.models] or [np.zeros((0, 128), np.uint8)]))
+            self._rows, self._inv_rows = integer_rows(_database_rows(db))
             self._opencl = None
             if config.mode == "opencl":
                 from .opencl_matching import opencl_matcher
@@ -81,12 +92,32 @@ class MatchIndex:
         parts = np.array_split(queries, self.config.threads)
         return list(self._pool.map(fn, parts))
 
-    def knn(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """k nearest database rows (Q, k) and squared distances (Q, k) from the shared kd-tree."""
+    def knn(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """k nearest database rows (Q, k) of the image's uint8 ``descriptors``, with their squared distances
+        between unit descriptors (Q, k), from the shared index; rows are -1 where fewer were found."""
         k = min(k, len(self.db.descriptors))
+        if self.config.index == "hnsw":
+            return self._graph_knn(descriptors, k)
         checks = dict(checks=self.config.checks)
+        queries = normalized_descriptors(descriptors)
         out = self._parallel(lambda q: self._tree.knnSearch(q, k, params=checks), queries)
-        return np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out])
+        return np.concatenate([o[0] for o in out]).astype(np.int64), np.concatenate([o[1] for o in out])
+
+    def _graph_knn(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The HNSW search runs on the integer descriptors (whose norms are all 512 +- 0.3%, so it finds the
+        same neighbours); the distances between unit descriptors are then computed exactly, as ``brute``
+        does, and each query's neighbours sorted by them."""
+        queries, inv_queries = integer_rows(descriptors)
+        faiss.omp_set_num_threads(max(1, self.config.threads))
+        params = faiss.SearchParametersHNSW(efSearch=max(self.config.hnsw_ef, k))
+        _, rows = self._graph.search(queries, k, params=params)
+        found = rows >= 0
+        safe = np.where(found, rows, 0)
+        dots = np.einsum("qd,qkd->qk", queries, self._rows[safe])
+        dists = 2.0 - 2.0 * (dots * inv_queries[:, None]) * self._inv_rows[safe]
+        dists = np.where(found, np.maximum(dists, 0.0), np.inf).astype(np.float32)
+        order = np.argsort(dists, axis=1, kind="stable")
+        return np.take_along_axis(np.where(found, rows, -1), order, axis=1), np.take_along_axis(dists, order, axis=1)
 
     def two_nearest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``exact_two_nearest`` of uint8 ``queries``, on the OpenCL device when there is one."""
@@ -96,14 +127,43 @@ class MatchIndex:
         return exact_two_nearest(queries, inv_queries, self._rows, self._inv_rows, self.db.offsets)
 
 
+_GRAPHS: dict[tuple, "faiss.IndexHNSWSQ"] = {}
+
+
+def _database_rows(db: ModelDatabase) -> np.ndarray:
+    """Every model's uint8 descriptors, in database row order."""
+    return np.concatenate([m.descriptors for m in db.models] or [np.zeros((0, 128), np.uint8)])
+
+
+def _hnsw_graph(rows: np.ndarray, m: int, ef_build: int) -> "faiss.IndexHNSWSQ":
+    """The HNSW graph (faiss, ``m`` links per node) over float32 rows of integer descriptors, stored as
+    bytes (``QT_8bit_direct``: exact for 0..255, a quarter of the memory traffic of floats). Built on one
+    thread so that it is the same in every process, once per process for the same rows (~1 s at 20k
+    features); the last few are kept."""
+    key = (hashlib.sha1(np.ascontiguousarray(rows).data).digest(), rows.shape, m, ef_build)
+    if key not in _GRAPHS:
+        threads = faiss.omp_get_max_threads()
+        faiss.omp_set_num_threads(1)
+        try:
+            graph = faiss.IndexHNSWSQ(rows.shape[1], faiss.ScalarQuantizer.QT_8bit_direct, m)
+            graph.hnsw.efConstruction = ef_build
+            graph.train(rows)
+            graph.add(rows)
+        finally:
+            faiss.omp_set_num_threads(threads)
+        if len(_GRAPHS) >= 4:
+            _GRAPHS.pop(next(iter(_GRAPHS)))
+        _GRAPHS[key] = graph
+    return _GRAPHS[key]
+
+
 def _ratio_pass(d1: np.ndarray, d2: np.ndarray, ratio: float) -> np.ndarray:
     return d1 < ratio * d2
 
 
-def _match_moped(index: MatchIndex, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _match_moped(index: MatchIndex, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """k-ANN with the per-model ratio test (the paper's MOPED matcher)."""
-    rows, dists = index.knn(queries, k)
-    rows = rows.astype(np.int64)
+    rows, dists = index.knn(descriptors, k)
     k = rows.shape[1]
     if k < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -126,17 +186,18 @@ def _match_moped(index: MatchIndex, queries: np.ndarray, k: int) -> tuple[np.nda
     return qi[ok], rows[qi[ok], pos[ok]]
 
 
-def _match_simple(index: MatchIndex, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    rows, dists = index.knn(queries, 2)
+def _match_simple(index: MatchIndex, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    rows, dists = index.knn(descriptors, 2)
     if rows.shape[1] < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     ok = (rows[:, 1] >= 0) & _ratio_pass(dists[:, 0], dists[:, 1], index.config.ratio)
     qi = np.nonzero(ok)[0]
-    return qi, rows[qi, 0].astype(np.int64)
+    return qi, rows[qi, 0]
 
 
-def _match_posesec(index: MatchIndex, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _match_posesec(index: MatchIndex, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     checks = dict(checks=index.config.checks)
+    queries = normalized_descriptors(descriptors)
     qs, rs = [], []
     for tree, start in zip(index._trees, index.db.offsets[:-1]):
         if tree is None:
@@ -207,14 +268,13 @@ def match_features(features: Features, index: MatchIndex) -> Matches:
     if len(features) == 0 or len(db.descriptors) < 2:
         return Matches(np.zeros(0, np.int32), np.zeros(0, np.int64), np.zeros(0, np.int32),
                        np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32))
-    queries = normalized_descriptors(features.descriptors)
     mode = index.config.mode
     if mode == "moped":
-        qi, rows = _match_moped(index, queries, index.config.k)
+        qi, rows = _match_moped(index, features.descriptors, index.config.k)
     elif mode == "simple":
-        qi, rows = _match_simple(index, queries)
+        qi, rows = _match_simple(index, features.descriptors)
     elif mode == "posesec":
-        qi, rows = _match_posesec(index, queries)
+        qi, rows = _match_posesec(index, features.descriptors)
     elif mode in ("brute", "opencl"):
         qi, rows = _match_brute(index, features.descriptors)
     else:

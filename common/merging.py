@@ -106,16 +106,19 @@ def drop_explained(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray
 
 
 def drop_shared(matches: Matches, hypotheses: list[Hypothesis], min_points: int) -> list[Hypothesis]:
-    """Drop a hypothesis left with fewer than ``min_points`` image features of its own once every stronger
-    hypothesis (of any model) has claimed its features: one image feature shows one object, so a weak
-    object supported by the features of a stronger one is a look-alike of it, not a second object."""
+    """Drop a hypothesis left with fewer than ``min_points`` image points of its own once every stronger
+    hypothesis (of any model) has claimed its points: one image point shows one object, so a weak object
+    supported by the points of a stronger one is a look-alike of it, not a second object. Points, not
+    features: SIFT gives one keypoint several descriptors (one per orientation), which are one piece of
+    evidence."""
+    points = np.ascontiguousarray(matches.xy, dtype=np.float32).view(np.int64).reshape(-1)  # exact (x, y) keys
     claimed = np.zeros(0, np.int64)
     kept = []
     for h in sorted(hypotheses, key=lambda h: -h.score):
-        features = np.unique(matches.query[h.support])
-        if np.count_nonzero(~np.isin(features, claimed)) >= min_points:
+        own = np.unique(points[h.support])
+        if np.count_nonzero(~np.isin(own, claimed)) >= min_points:
             kept.append(h)
-            claimed = np.union1d(claimed, features)
+            claimed = np.union1d(claimed, own)
     return [h for h in hypotheses if any(h is k for k in kept)]
 
 

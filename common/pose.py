@@ -1,9 +1,11 @@
 """Steps 4 and 6, coarse and fine object detection: RANSAC + Levenberg-Marquardt on one cluster.
 
-MOPED's original drew 5- or 6-point samples and ran LM from a random initial pose on each; here each
-RANSAC sample is solved by OpenCV's minimal P3P solver inside its seeded USAC loop and the best
-hypothesis is refined by LM (``cv2.solvePnPRefineLM``) on its consistent points. Up to
-``config.max_objects`` objects are taken from one cluster, removing each one's points before the next.
+MOPED's original drew 5- or 6-point samples and ran LM from a random initial pose on each. Here OpenCV's
+RANSAC solves each sample with the minimal P3P solver (a 4th point picks among its solutions); the winner's
+consensus gets a pose from SQPnP and is then optimised locally: LM on the consensus, the consensus under the
+refined pose, and again (``consensus_refine``). Up to ``config.max_objects`` objects are taken from one
+cluster, removing each one's points before the next. Why not OpenCV's USAC loop, nor RANSAC's own final
+pose: README, "Parameters".
 """
 from __future__ import annotations
 
@@ -30,22 +32,22 @@ class Hypothesis:
 
 
 def ransac_seed(seed: int, pass_index: int, cluster_id: int, attempt: int) -> int:
-    """The RNG state of one RANSAC run: a function of the user's seed and the cluster alone, so that any
-    worker, in any process, draws the same samples for the same cluster."""
+    """The seed of one RANSAC run: a function of the user's seed and the cluster alone, so that any worker,
+    in any process, draws the same samples for the same cluster. (OpenCV's RANSAC draws from a fixed RNG
+    state; the run's points are shuffled by this seed.)"""
     h = (seed * 1_000_003 + pass_index * 10_007 + cluster_id * 101 + attempt) & 0x7FFFFFFF
     return h or 1
 
 
-def _usac_params(config: RansacConfig, state: int) -> cv2.UsacParams:
-    p = cv2.UsacParams()
-    p.threshold = float(np.sqrt(config.max_error_sq))
-    p.confidence = config.confidence
-    p.maxIterations = config.iterations
-    p.randomGeneratorState = state
-    p.sampler = cv2.SAMPLING_UNIFORM
-    p.score = cv2.SCORE_METHOD_MSAC
-    p.loMethod = cv2.LOCAL_OPTIM_NULL
-    return p
+def ransac_iterations(n: int, config: RansacConfig, sample: int = 4) -> int:
+    """RANSAC's stopping rule at the smallest inlier ratio that can still make a hypothesis: with ``n``
+    points of which at least ``min_inliers`` are inliers, the draws of ``sample`` points that find an
+    all-inlier one with ``confidence``; at most ``iterations``. A small cluster needs a handful of draws."""
+    w = min(1.0, config.min_inliers / max(n, 1))
+    if w >= 1.0:
+        return 1
+    need = np.log(1.0 - config.confidence) / np.log1p(-(w ** sample))
+    return int(max(1, min(config.iterations, np.ceil(need))))
 
 
 def refine_pose(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
@@ -55,6 +57,27 @@ def refine_pose(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray
     rvec, tvec = cv2.solvePnPRefineLM(xyz.astype(np.float64), xy.astype(np.float64), K, None,
                                       rvec.reshape(3, 1).copy(), tvec.reshape(3, 1).copy(), criteria=criteria)
     return rvec.reshape(3), tvec.reshape(3)
+
+
+def consensus_refine(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates: np.ndarray, inliers: np.ndarray,
+                     rvec: np.ndarray, tvec: np.ndarray, config: RansacConfig,
+                     widths: tuple[float, ...] = (4.0, 2.0), rounds: int = 4):
+    """Local optimisation of a RANSAC winner: LM on its consensus, then the consensus under the refined
+    pose, again and again. The first rounds take in points up to ``widths`` times the error bound, so that
+    a pose from a minimal sample of noisy points, or one caught in a nearby wrong minimum, is pulled by
+    every point near it; the last ``rounds`` use the bound itself, until the consensus stops changing
+    (after K. Lebeda, J. Matas, O. Chum, "Fixing the locally optimized RANSAC", BMVC 2012).
+    Returns (rvec, tvec, consensus) or None when fewer than 4 points remain."""
+    for width in widths + (1.0,) * rounds:
+        rvec, tvec = refine_pose(xyz[inliers], xy[inliers], K, rvec, tvec, config.lm_iterations)
+        err = reprojection_errors_sq(K, rvec, tvec, xyz[candidates], xy[candidates])
+        consensus = candidates[err < width * config.max_error_sq]
+        if len(consensus) < 4:
+            return None
+        if width == 1.0 and np.array_equal(consensus, inliers):
+            break
+        inliers = consensus
+    return rvec, tvec, consensus
 
 
 def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig, seed: int = 0,
@@ -68,22 +91,29 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
     for attempt in range(config.max_objects):
         if len(remaining) < max(config.min_inliers, 6):
             break
-        params = _usac_params(config, ransac_seed(seed, pass_index, cluster.id, attempt))
+        order = np.random.default_rng(ransac_seed(seed, pass_index, cluster.id, attempt)).permutation(remaining)
         try:
-            ok, _, rvec, tvec, inliers = cv2.solvePnPRansac(xyz[remaining], xy[remaining], K, None, params=params)
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                xyz[order], xy[order], K, None, iterationsCount=ransac_iterations(len(order), config),
+                reprojectionError=float(np.sqrt(config.max_error_sq)), confidence=config.confidence,
+                flags=cv2.SOLVEPNP_P3P)
         except cv2.error:
             break
-        if not ok or inliers is None or len(inliers) < config.min_inliers:
+        if not ok or inliers is None or len(inliers) < max(4, config.min_inliers - 2):
+            break  # refinement takes in a point or two, hardly ever more (README, "Pose estimation")
+        inl = np.sort(order[inliers.reshape(-1)])
+        try:  # RANSAC's own pose (EPnP on its consensus) can be far off for flat objects: SQPnP instead
+            _, rvec, tvec = cv2.solvePnP(xyz[inl], xy[inl], K, None, flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error:  # a degenerate consensus (e.g. repeated points): keep RANSAC's pose
+            pass
+        refined = consensus_refine(xyz, xy, K, remaining, inl, rvec, tvec, config)
+        if refined is None:
             break
-        inl = remaining[inliers.reshape(-1)]
-        rvec, tvec = refine_pose(xyz[inl], xy[inl], K, rvec, tvec, config.lm_iterations)
-        err = reprojection_errors_sq(K, rvec, tvec, xyz[remaining], xy[remaining])
-        consistent = err < config.max_error_sq
-        inl = remaining[consistent]
+        rvec, tvec, inl = refined
         if len(inl) < config.min_inliers or tvec[2] <= 0:
             break
         found.append(Hypothesis(cluster.model, rvec, tvec, cluster.idx[inl]))
-        remaining = remaining[~consistent]
+        remaining = np.setdiff1d(remaining, inl, assume_unique=True)
     return found
 
 

@@ -12,7 +12,7 @@ from common.access import AccessError, login, read_credentials
 from common.messages import Detections, EndOfStream, Frame, decode, encode
 from launcher.demo import ensure_demo
 from stages.node import session_config
-from test_graph import ROOT, Launch, assert_same, in_process, wait_for_tokens
+from test_graph import ROOT, Launch, assert_same, in_process
 
 
 def credentials_file(path, text="robot:7f3a-graph-secret\noperator:op-secret\n"):
@@ -67,7 +67,7 @@ def test_only_configured_users_can_publish_frames_or_receive_results(tmp_path):
     session = zenoh.open(session_config("client", connect=[endpoint], credentials=secret))
     try:
         session.declare_subscriber("moped/detections", on_detections)
-        wait_for_tokens(session, ["extraction", "sink"])
+        launch.wait_ready()
         intruder.put("moped/frames/0", encode(Frame(len(images), "intruder.png", "png", images[0].read_bytes())))
         for i, path in enumerate(images):
             session.put("moped/frames/0", encode(Frame(i, str(path), "png", path.read_bytes())))

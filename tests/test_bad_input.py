@@ -150,11 +150,7 @@ def test_garbage_on_every_topic_and_bad_frames_give_one_line_each_and_the_graph_
     readers = graph_topics()
 
     launch = Launch("--source", "external", "--models", str(models), "--intrinsics", "700,700,320,240")
-    endpoint = launch.wait_listening()
-    deadline = time.time() + 120
-    while not any("graph ready" in line for line in launch.stderr):
-        assert time.time() < deadline and launch.proc.poll() is None, "".join(launch.stderr)
-        time.sleep(0.05)
+    endpoint = launch.wait_ready()
     session = zenoh.open(session_config("client", connect=[endpoint]))
     finished: dict[int, object] = {}
     cond = threading.Condition()

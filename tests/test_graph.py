@@ -65,6 +65,16 @@ class Launch:
         assert self._ready.wait(timeout), "".join(self.stderr)
         return self.endpoint
 
+    def wait_ready(self, timeout=120):
+        """The endpoint, once an external-source graph says every stage is up ("graph ready"): frames sent
+        before then can reach a stage whose next stage is still loading (e.g. building its search index)."""
+        endpoint = self.wait_listening(timeout)
+        deadline = time.time() + timeout
+        while not any("graph ready" in line for line in self.stderr):
+            assert time.time() < deadline and self.proc.poll() is None, "".join(self.stderr)
+            time.sleep(0.05)
+        return endpoint
+
     def results(self, timeout=300):
         out = self.proc.stdout.read()
         self.proc.wait(timeout)

@@ -53,10 +53,7 @@ def objects(results) -> list:
 def replay_into_fresh_graph(recording, *replay_args, graph_args=()):
     """A graph without a source, fed by ``moped replay``; its printed results."""
     launch = Launch("--source", "external", *graph_args)
-    endpoint = launch.wait_listening()
-    deadline = time.time() + 60
-    while not any("graph ready" in line for line in launch.stderr) and time.time() < deadline:
-        time.sleep(0.05)
+    endpoint = launch.wait_ready()
     done = moped("replay", recording, "--connect", endpoint, *replay_args)
     assert done.returncode == 0, done.stderr
     return launch.results()
