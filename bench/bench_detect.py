@@ -59,14 +59,16 @@ def run(repeats: int) -> str:
 
     modes = {}
     features = {name: extract_features(gray, config.extraction, camera) for name, gray in images.items()}
-    for mode in MATCHER_MODES:
-        cfg = config.with_overrides({"matching.mode": mode})
+    variants = {mode: {"matching.mode": mode} for mode in MATCHER_MODES}
+    variants = {"moped": variants.pop("moped"), "moped, kd-tree index": {"matching.index": "kdtree"}, **variants}
+    for mode, overrides in variants.items():
+        cfg = config.with_overrides(overrides)
         progress(f"matching mode {mode}")
         index = MatchIndex(db, cfg.matching)
         mode_detector = Detector(db, camera, cfg)
         times, counts, same = [], [], 0
         for name, f in features.items():
-            for _ in range(max(1, repeats if mode != "brute" else 1)):
+            for _ in range(max(1, repeats if cfg.matching.mode != "brute" else 1)):
                 t0 = time.perf_counter()
                 m = match_features(f, index)
                 times.append((time.perf_counter() - t0) * 1000)

@@ -47,7 +47,7 @@ class MatchingConfig:
     ratio: float = 0.8
     hnsw_m: int = 16
     hnsw_ef_build: int = 80
-    hnsw_ef: int = 16
+    hnsw_ef: int = 10
     trees: int = 4
     checks: int = 64
     threads: int = 2

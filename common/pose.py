@@ -1,7 +1,8 @@
 """Steps 4 and 6, coarse and fine object detection: RANSAC + Levenberg-Marquardt on one cluster.
 
 MOPED's original drew 5- or 6-point samples and ran LM from a random initial pose on each. Here OpenCV's
-RANSAC solves each sample with the minimal P3P solver (a 4th point picks among its solutions); the winner's
+RANSAC solves each sample with the minimal AP3P solver (Ke and Roumeliotis, CVPR 2017; a 4th point picks
+among its solutions); the winner's
 consensus gets a pose from SQPnP and is then optimised locally: LM on the consensus, the consensus under the
 refined pose, and again (``consensus_refine``). Up to ``config.max_objects`` objects are taken from one
 cluster, removing each one's points before the next. Why not OpenCV's USAC loop, nor RANSAC's own final
@@ -53,7 +54,7 @@ def ransac_iterations(n: int, config: RansacConfig, sample: int = 4) -> int:
 def refine_pose(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
                 iterations: int) -> tuple[np.ndarray, np.ndarray]:
     """Levenberg-Marquardt minimisation of the reprojection error from (rvec, tvec)."""
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, 1e-10)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, 1e-6)
     rvec, tvec = cv2.solvePnPRefineLM(xyz.astype(np.float64), xy.astype(np.float64), K, None,
                                       rvec.reshape(3, 1).copy(), tvec.reshape(3, 1).copy(), criteria=criteria)
     return rvec.reshape(3), tvec.reshape(3)
@@ -61,7 +62,7 @@ def refine_pose(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray
 
 def consensus_refine(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates: np.ndarray, inliers: np.ndarray,
                      rvec: np.ndarray, tvec: np.ndarray, config: RansacConfig,
-                     widths: tuple[float, ...] = (4.0, 2.0), rounds: int = 4):
+                     widths: tuple[float, ...] = (2.0,), rounds: int = 4):
     """Local optimisation of a RANSAC winner: LM on its consensus, then the consensus under the refined
     pose, again and again. The first rounds take in points up to ``widths`` times the error bound, so that
     a pose from a minimal sample of noisy points, or one caught in a nearby wrong minimum, is pulled by
@@ -96,7 +97,7 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
             ok, rvec, tvec, inliers = cv2.solvePnPRansac(
                 xyz[order], xy[order], K, None, iterationsCount=ransac_iterations(len(order), config),
                 reprojectionError=float(np.sqrt(config.max_error_sq)), confidence=config.confidence,
-                flags=cv2.SOLVEPNP_P3P)
+                flags=cv2.SOLVEPNP_AP3P)
         except cv2.error:
             break
         if not ok or inliers is None or len(inliers) < max(4, config.min_inliers - 2):

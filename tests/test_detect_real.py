@@ -22,9 +22,15 @@ pytestmark = needs_real_data
 # real objects here score 9-190): a second rice_tuscan at the hand-held box's edge and one on the
 # juicebox, in image_0004, which no person sees as separate boxes; and the kettle in image_0004, which the
 # hand-held box hides but for its handle (the original scored it 20 there, against 128-158 when in view).
+# Then what the issue lets either side report or not: the tomato soup can on top of the stack in images
+# 3-6, partly hidden there (the original scored it 12-17, against 25-28 for the can in front); found with
+# most RANSAC seeds (README, "Results on the real frames").
 ORIGINAL_ONLY = {("image_0004.jpg", "rice_tuscan", (0.13, 0.01, 0.58)),
                  ("image_0004.jpg", "rice_tuscan", (-0.03, 0.05, 0.59)),
-                 ("image_0004.jpg", "teakettle", (0.09, 0.0, 0.77))}
+                 ("image_0004.jpg", "teakettle", (0.09, 0.0, 0.77)),
+                 *(("image_000%d.jpg" % i, "tomatosoup", t) for i, t in
+                   ((3, (0.0, -0.05, 0.68)), (4, (0.0, -0.05, 0.68)), (5, (-0.0, -0.04, 0.68)),
+                    (6, (0.0, -0.05, 0.68))))}
 
 
 @pytest.fixture(scope="module")
