@@ -12,9 +12,9 @@ Five modes, four as compared in the paper (section V-B, Fig. 5, Table II):
   matches as ``brute``; ``brute`` itself when no OpenCL device is found.
 
 The index behind ``moped`` and ``simple`` is an HNSW graph (faiss) by default, or the paper's randomised
-kd-trees (FLANN, ``matching.index=kdtree``): at the same cost the graph finds the exact nearest neighbour
-for ~96% of the queries against the kd-trees' ~55%, and the weak instances' true matches with it (README,
-"Matching").
+kd-trees (FLANN, ``matching.index=kdtree``): in less than half the time the graph finds the exact nearest
+neighbour for ~93% of the queries against the kd-trees' ~67%, and the weak instances' true matches with it
+(README, "Matching: why an HNSW graph").
 
 Distances are squared Euclidean between unit descriptors; a match passes when d1^2 / d2^2 < ``ratio``.
 """
@@ -54,7 +54,7 @@ class Matches:
 
 
 class MatchIndex:
-    """Search structures over one database, built once (a kd-tree build costs ~85 ms at 20k features).
+    """Search structures over one database, built once (at 20k features: kd-trees ~85 ms, the graph ~1 s).
 
     Every process builds the same structure for the same database, so finds the same neighbours: FLANN's
     randomised kd-trees draw from OpenCV's RNG, seeded before each build; the HNSW graph is built on one
