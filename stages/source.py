@@ -237,6 +237,8 @@ def run(spec: NodeSpec) -> None:
         if isinstance(item, int):
             total = item
         else:
+            if not live:  # a file frame's latency starts when it is sent, not when it was read ahead of the window
+                item.stamps["source"] = [time.time()] * 2
             window.send(item)
     window.wait(lambda: not window.inflight)
     if total is not None and node.running:
