@@ -25,7 +25,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
-import faiss
 import numpy as np
 
 from .config import MatchingConfig
@@ -107,6 +106,7 @@ class MatchIndex:
         """The HNSW search runs on the integer descriptors (whose norms are all 512 +- 0.3%, so it finds the
         same neighbours); the distances between unit descriptors are then computed exactly, as ``brute``
         does, and each query's neighbours sorted by them."""
+        import faiss
         queries, inv_queries = integer_rows(descriptors)
         faiss.omp_set_num_threads(max(1, self.config.threads))
         params = faiss.SearchParametersHNSW(efSearch=max(self.config.hnsw_ef, k))
@@ -140,6 +140,7 @@ def _hnsw_graph(rows: np.ndarray, m: int, ef_build: int) -> "faiss.IndexHNSWSQ":
     bytes (``QT_8bit_direct``: exact for 0..255, a quarter of the memory traffic of floats). Built on one
     thread so that it is the same in every process, once per process for the same rows (~1 s at 20k
     features); the last few are kept."""
+    import faiss  # here, not at the top: a stage that only imports Matches need not load faiss (+18 MiB)
     key = (hashlib.sha1(np.ascontiguousarray(rows).data).digest(), rows.shape, m, ef_build)
     if key not in _GRAPHS:
         threads = faiss.omp_get_max_threads()
