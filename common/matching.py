@@ -66,8 +66,9 @@ class MatchIndex:
         self._pool = ThreadPoolExecutor(max(1, config.threads)) if config.threads > 1 else None
         if config.mode in ("moped", "simple") and len(db.descriptors):
             if config.index == "hnsw":
-                self._rows, self._inv_rows = integer_rows(_database_rows(db))
-                self._graph = _hnsw_graph(self._rows, config.hnsw_m, config.hnsw_ef_build)
+                self._codes = _database_rows(db)  # uint8: the exact distances need no float copy
+                rows, self._inv_rows = integer_rows(self._codes)
+                self._graph = _hnsw_graph(rows, config.hnsw_m, config.hnsw_ef_build)
             else:
                 self._tree = self._build(db.descriptors)
         elif config.mode == "posesec":
@@ -113,7 +114,7 @@ class MatchIndex:
         _, rows = self._graph.search(queries, k, params=params)
         found = rows >= 0
         safe = np.where(found, rows, 0)
-        dots = np.einsum("qd,qkd->qk", queries, self._rows[safe])
+        dots = np.einsum("qd,qkd->qk", queries, self._codes[safe].astype(np.float32))
         dists = 2.0 - 2.0 * (dots * inv_queries[:, None]) * self._inv_rows[safe]
         dists = np.where(found, np.maximum(dists, 0.0), np.inf).astype(np.float32)
         order = np.argsort(dists, axis=1, kind="stable")

@@ -2,9 +2,8 @@
 
 MOPED's original drew 5- or 6-point samples and ran LM from a random initial pose on each. Here OpenCV's
 RANSAC solves each sample with the minimal AP3P solver (Ke and Roumeliotis, CVPR 2017; a 4th point picks
-among its solutions); the winner's
-consensus gets a pose from SQPnP and is then optimised locally: LM on the consensus, the consensus under the
-refined pose, and again (``consensus_refine``). Up to ``config.max_objects`` objects are taken from one
+among its solutions); the winner's consensus gets a pose from SQPnP and is then optimised locally: LM on the
+consensus, the consensus under the refined pose, and again (``consensus_refine``). Up to ``config.max_objects`` objects are taken from one
 cluster, removing each one's points before the next. Why not OpenCV's USAC loop, nor RANSAC's own final
 pose: README, "Parameters".
 """
@@ -101,7 +100,7 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
         except cv2.error:
             break
         if not ok or inliers is None or len(inliers) < max(4, config.min_inliers - 2):
-            break  # refinement takes in a point or two, hardly ever more (README, "Pose estimation")
+            break  # refinement takes in a point or two, hardly ever more (README, "Parameters")
         inl = np.sort(order[inliers.reshape(-1)])
         try:  # RANSAC's own pose (EPnP on its consensus) can be far off for flat objects: SQPnP instead
             _, rvec, tvec = cv2.solvePnP(xyz[inl], xy[inl], K, None, flags=cv2.SOLVEPNP_SQPNP)
