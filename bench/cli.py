@@ -45,6 +45,9 @@ def run(names: list[str], sizes: Sizes, out: Path, as_json: bool = False, quick:
 
 
 def cmd_bench(args) -> int:
+    if args.benchmark == "accuracy":
+        from .accuracy import cmd_accuracy
+        return cmd_accuracy(args)
     names = list(BENCHMARKS) if args.benchmark == "all" else [args.benchmark]
     out = Path(args.out) if args.out else RESULTS / ("quick" if args.quick else "")
     path = run(names, QUICK if args.quick else FULL, out, args.json, args.quick)
@@ -54,8 +57,16 @@ def cmd_bench(args) -> int:
 
 
 def add_commands(subparsers) -> None:
-    p = subparsers.add_parser("bench", help="the paper's benchmarks: Rotation, Zoom, movies, scalability")
-    p.add_argument("benchmark", choices=[*BENCHMARKS, "all"])
+    p = subparsers.add_parser("bench", help="the paper's benchmarks (Rotation, Zoom, movies, scalability; 'all'), "
+                                            "and accuracy on unseen objects and views ('accuracy')")
+    p.add_argument("benchmark", choices=[*BENCHMARKS, "all", "accuracy"])
+    p.add_argument("--suite", choices=["cards", "objects", "all"], default="all", help="accuracy: which scenes")
+    p.add_argument("--seeds", default="held-out",
+                   help="accuracy: 'held-out' (1000-1007), 'tuning' (0-7), or e.g. '1000-1015' or '3,5' "
+                        "(seeds from 1000 on are held out)")
+    p.add_argument("--scenes", type=int, default=4, help="accuracy: scenes per seed")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="accuracy: a detector parameter, as for moped detect")
     p.add_argument("--quick", action="store_true", help="a small version of each benchmark (minutes)")
     p.add_argument("--json", action="store_true", help="one JSON object per line per measurement")
     p.add_argument("--out", help="folder for REPORT.md, results.json and plots "

@@ -54,27 +54,38 @@ class Score:
                 "t_err_mm": med(self.t_err_mm), "r_err_deg": med(self.r_err_deg)}
 
 
-def score(detections: list[Detection], truth: list[Instance]) -> Score:
-    """Pair detections with instances (closest first, within the tolerance) and count."""
+def pair_one_to_one(detections: list[Detection], truth: list[Instance], within) -> list[tuple[float, int, int]]:
+    """(translation error m, detection index, instance index) of the pairs, closest first, each detection and
+    instance used once; ``within(detection, instance, t_err_m)`` says whether a same-model pair may pair."""
     pairs = []
     for d, det in enumerate(detections):
         for g, inst in enumerate(truth):
             if det.model != inst.model:
                 continue
             err = float(np.linalg.norm(np.asarray(det.tvec) - inst.tvec))
-            if err < max(TOLERANCE_M, TOLERANCE_REL * float(np.linalg.norm(inst.tvec))):
+            if within(det, inst, err):
                 pairs.append((err, d, g))
-    used_d, used_g = set(), set()
-    out = Score(counted=sum(i.visible >= MIN_VISIBLE for i in truth), detections=len(detections))
+    used_d, used_g, out = set(), set(), []
     for err, d, g in sorted(pairs):
-        if d in used_d or g in used_g:
-            continue
-        used_d.add(d)
-        used_g.add(g)
+        if d not in used_d and g not in used_g:
+            used_d.add(d)
+            used_g.add(g)
+            out.append((err, d, g))
+    return out
+
+
+def rotation_error_deg(det: Detection, inst: Instance) -> float:
+    return rotation_angle_deg(rvec_to_matrix(det.rvec), rvec_to_matrix(inst.rvec))
+
+
+def score(detections: list[Detection], truth: list[Instance]) -> Score:
+    """Pair detections with instances (closest first, within the tolerance) and count."""
+    near = (lambda det, inst, err: err < max(TOLERANCE_M, TOLERANCE_REL * float(np.linalg.norm(inst.tvec))))
+    out = Score(counted=sum(i.visible >= MIN_VISIBLE for i in truth), detections=len(detections))
+    for err, d, g in pair_one_to_one(detections, truth, near):
         out.correct += 1
         if truth[g].visible >= MIN_VISIBLE:
             out.found += 1
             out.t_err_mm.append(err * 1000)
-            out.r_err_deg.append(rotation_angle_deg(rvec_to_matrix(detections[d].rvec),
-                                                    rvec_to_matrix(truth[g].rvec)))
+            out.r_err_deg.append(rotation_error_deg(detections[d], truth[g]))
     return out

@@ -20,6 +20,7 @@ from common.builders import build_planar_model
 from common.camera import Camera
 from common.geometry import matrix_to_rvec, rvec_to_matrix
 from common.models import Model, ModelDatabase
+from common.render import Box, Placement, render_box, render_cylinder
 from common.synthetic import CardPlacement, background, card_homography
 
 TEXTURE_SIZE = (400, 300)
@@ -121,6 +122,10 @@ class Card:
     model: str | None
     gain: float = 1.0
     bias: float = 0.0
+    texture: np.ndarray | None = None  # the face; None: ``card_face(seed)``
+
+    def face(self) -> np.ndarray:
+        return card_face(self.seed) if self.texture is None else self.texture
 
 
 @dataclass
@@ -151,7 +156,7 @@ class Frame:
 
 
 def _corners(K: np.ndarray, card: Card) -> np.ndarray | None:
-    h, w = TEXTURE_SIZE[1], TEXTURE_SIZE[0]
+    h, w = card.face().shape[:2]
     half = np.array([card.width / 2, card.width * h / w / 2])
     local = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float64) * np.array([*half, 0])
     Xc = local @ rvec_to_matrix(card.rvec).T + np.asarray(card.tvec, np.float64)
@@ -173,16 +178,16 @@ def _draw_card(img: np.ndarray, ids: np.ndarray, K: np.ndarray, card: Card, iden
     x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
     if x1 <= x0 or y1 <= y0 or area < 4:
         return area
-    face = card_face(card.seed)
+    face = full = card.face()
     scale = np.sqrt(area / (face.shape[0] * face.shape[1]))
     f = 1.0
     if scale < 0.5:  # a camera integrates over its pixels: shrink the face first instead of aliasing it
         f = min(1.0, 2.0 * scale)
         face = cv2.resize(face, (max(2, round(face.shape[1] * f)), max(2, round(face.shape[0] * f))),
                           interpolation=cv2.INTER_AREA)
-        f = face.shape[1] / TEXTURE_SIZE[0]
+        f = face.shape[1] / full.shape[1]
     A = np.array([[1 / f, 0, 0.5 / f - 0.5], [0, 1 / f, 0.5 / f - 0.5], [0, 0, 1.0]])
-    placement = CardPlacement(np.empty((TEXTURE_SIZE[1], TEXTURE_SIZE[0], 0)), card.width, card.rvec, card.tvec)
+    placement = CardPlacement(full, card.width, card.rvec, card.tvec)
     H_roi = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ card_homography(K, placement) @ A
     size = (x1 - x0, y1 - y0)
     lit = np.clip(face.astype(np.float32) * card.gain + card.bias, 0, 255)
@@ -207,14 +212,34 @@ def backdrop(seed: int, size: tuple[int, int]) -> np.ndarray:
     return img + cv2.GaussianBlur(layer, (0, 0), max(2.0, w / 150))
 
 
-def render(cards: list[Card], camera: Camera, seed: int, nuisance: Nuisance = Nuisance()) -> Frame:
-    """Draw ``cards`` in list order (painter's order: later cards cover earlier ones), then occluders and
-    the nuisances; the ground truth holds every database card that projects into the frame."""
+@dataclass
+class Solid:
+    """One box or can (``common.render`` shapes) in a scene; ``model`` is None for a distractor."""
+    placement: Placement
+    model: str | None
+
+
+def _draw_solid(img: np.ndarray, ids: np.ndarray, K: np.ndarray, solid: Solid, ident: int) -> float:
+    """Paint one box or can and its id; returns its projected area in the frame (px)."""
+    size = (ids.shape[1], ids.shape[0])
+    colour, alpha = (render_box if isinstance(solid.placement.shape, Box) else render_cylinder)(K, size, solid.placement)
+    img[:] = img * (1 - alpha[..., None]) + colour * alpha[..., None]
+    ids[alpha > 0.5] = ident
+    return float(np.count_nonzero(alpha > 0.5))
+
+
+def render(cards: list[Card], camera: Camera, seed: int, nuisance: Nuisance = Nuisance(),
+           solids: list[Solid] = ()) -> Frame:
+    """Draw ``cards`` in list order (painter's order: later cards cover earlier ones), then ``solids`` far to
+    near, then occluders and the nuisances; the ground truth holds every database card that projects into
+    the frame, then every database solid (its visible fraction counts only the part inside the frame)."""
     K, size = camera.K, (camera.width, camera.height)
     rng = np.random.default_rng([seed, 5])
     img = backdrop(seed, size)
     ids = np.zeros((size[1], size[0]), np.uint16)
     areas = [_draw_card(img, ids, K, c, i + 1) for i, c in enumerate(cards)]
+    solids = sorted(solids, key=lambda s: -float(np.linalg.norm(s.placement.tvec)))
+    areas += [_draw_solid(img, ids, K, s, len(cards) + i + 1) for i, s in enumerate(solids)]
     w, h = size
     for _ in range(nuisance.occluders):
         pts = rng.normal([rng.uniform(0, w), rng.uniform(0, h)], [w / 18, h / 18], (7, 2)).astype(np.int32)
@@ -232,10 +257,11 @@ def render(cards: list[Card], camera: Camera, seed: int, nuisance: Nuisance = Nu
     if nuisance.jpeg:
         image = cv2.imdecode(cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, nuisance.jpeg])[1],
                              cv2.IMREAD_COLOR)
-    counts = np.bincount(ids.ravel(), minlength=len(cards) + 1)
-    truth = [Instance(c.model, np.asarray(c.rvec, float), np.asarray(c.tvec, float),
-                      float(counts[i + 1] / a) if a > 0 else 0.0, a)
-             for i, (c, a) in enumerate(zip(cards, areas)) if c.model is not None and counts[i + 1] > 0]
+    counts = np.bincount(ids.ravel(), minlength=len(areas) + 1)
+    poses = [(c.model, c.rvec, c.tvec) for c in cards] + [(s.model, s.placement.rvec, s.placement.tvec) for s in solids]
+    truth = [Instance(model, np.asarray(rvec, float), np.asarray(tvec, float),
+                      min(1.0, float(counts[i + 1] / a)) if a > 0 else 0.0, a)
+             for i, ((model, rvec, tvec), a) in enumerate(zip(poses, areas)) if model is not None and counts[i + 1] > 0]
     return Frame(image, camera, truth)
 
 

@@ -39,12 +39,15 @@ class MatchingConfig:
     graph, faiss; ``hnsw_m`` links per node, ``hnsw_ef_build`` / ``hnsw_ef`` candidates kept while building
     / searching) or ``kdtree`` (the paper's randomised kd-trees, FLANN; ``trees``, ``checks``, which
     ``posesec`` uses too).
-    ``ratio`` bounds the *squared* distance ratio d1^2 / d2^2, as the original does.
+    ``ratio`` bounds the *squared* distance ratio d1^2 / d2^2, as the original does; in ``moped`` mode
+    the second neighbour is a different point: one of the same model within ``same_point_m`` (metres)
+    of the nearest is the same point again.
     """
     mode: str = "moped"
     index: str = "hnsw"
     k: int = 4
     ratio: float = 0.8
+    same_point_m: float = 0.001
     hnsw_m: int = 16
     hnsw_ef_build: int = 80
     hnsw_ef: int = 10

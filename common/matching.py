@@ -164,27 +164,40 @@ def _ratio_pass(d1: np.ndarray, d2: np.ndarray, ratio: float) -> np.ndarray:
 
 
 def _match_moped(index: MatchIndex, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """k-ANN with the per-model ratio test (the paper's MOPED matcher)."""
+    """k-ANN with the per-model ratio test (the paper's MOPED matcher).
+
+    For each model among a query's k neighbours, its nearest is tested against the next neighbour that is
+    a *different point*: of the same model where there is one, else of any model. Neighbours of the same
+    model within ``same_point_m`` of the nearest's point are the same point seen again (another SIFT
+    orientation, or another of the views a builder simulates) and are no evidence of ambiguity. When
+    only such repeats follow, the last of them bounds the distance of any different point from below."""
     rows, dists = index.knn(descriptors, k)
     k = rows.shape[1]
     if k < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     valid = rows >= 0
     models = np.where(valid, index.db.model_of_row[np.clip(rows, 0, None)], -1).astype(np.int64)
-    # Group each row's neighbours by model, keeping list order inside a group.
-    order = np.argsort(models * k + np.arange(k), axis=1, kind="stable")
-    sm = np.take_along_axis(models, order, axis=1)
-    first = np.ones_like(sm, dtype=bool)
-    first[:, 1:] = sm[:, 1:] != sm[:, :-1]
-    first &= sm >= 0
-    has_second = np.zeros_like(first)
-    has_second[:, :-1] = first[:, :-1] & (sm[:, 1:] == sm[:, :-1])
-    qi, si = np.nonzero(first)
-    pos = order[qi, si]                          # list position of the model's nearest neighbour
-    second_pos = np.where(has_second[qi, si], order[qi, np.minimum(si + 1, k - 1)], pos + 1)
-    ok = second_pos < k
-    qi, pos, second_pos = qi[ok], pos[ok], second_pos[ok]
-    ok = valid[qi, second_pos] & _ratio_pass(dists[qi, pos], dists[qi, second_pos], index.config.ratio)
+    # The first (nearest) neighbour of each model in each query's list.
+    first = valid.copy()
+    for j in range(1, k):
+        first[:, j] &= np.all(models[:, :j] != models[:, j:j + 1], axis=1)
+    qi, pos = np.nonzero(first)
+    points = index.db.points
+    own = points[rows[qi, pos]]
+    same_model, any_model, repeat = (np.full(len(qi), k) for _ in range(3))
+    eps_sq = index.config.same_point_m ** 2
+    for j in range(1, k):
+        after = (j > pos) & valid[qi, j]
+        same = after & (models[qi, j] == models[qi, pos])
+        dup = same & (np.sum((points[np.clip(rows[qi, j], 0, None)] - own) ** 2, axis=1) <= eps_sq)
+        repeat = np.where(dup, j, repeat)  # the last repeat
+        distinct = after & ~dup
+        same_model = np.where((same_model == k) & distinct & same, j, same_model)
+        any_model = np.where((any_model == k) & distinct, j, any_model)
+    second = np.where(same_model < k, same_model, np.where(any_model < k, any_model, repeat))
+    ok = second < k
+    qi, pos, second = qi[ok], pos[ok], second[ok]
+    ok = _ratio_pass(dists[qi, pos], dists[qi, second], index.config.ratio)
     return qi[ok], rows[qi[ok], pos[ok]]
 
 

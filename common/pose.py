@@ -80,6 +80,45 @@ def consensus_refine(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates:
     return rvec, tvec, consensus
 
 
+def is_planar(xyz: np.ndarray, tolerance: float = 0.01) -> bool:
+    """Whether points (N, 3) lie on one plane: their thinnest spread under ``tolerance`` of their widest."""
+    if len(xyz) < 4:
+        return False
+    s = np.linalg.svd(xyz - xyz.mean(axis=0), compute_uv=False)
+    return bool(s[2] <= tolerance * s[0])
+
+
+def other_plane_pose(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates: np.ndarray, refined: tuple,
+                     config: RansacConfig) -> tuple:
+    """The better of a plane's two poses. A plane seen small or far is two-fold ambiguous: two poses, one
+    tilted each way about the line of sight, project it almost alike, and LM keeps whichever RANSAC's sample
+    fell near. When the consensus is planar, both of IPPE's solutions (T. Collins, A. Bartoli, "Infinitesimal
+    plane-based pose estimation", IJCV 2014) are optimised locally as the winner was; the one with more
+    consistent points wins, ties going to the lower reprojection error."""
+    rvec, tvec, inl = refined
+    if not is_planar(xyz[inl]):
+        return refined
+    try:
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(xyz[inl], xy[inl], K, None, flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error:
+        return refined
+    best, best_key = refined, _support_key(xyz, xy, K, refined, config)
+    for r, t in zip(rvecs[:n], tvecs[:n]):
+        other = consensus_refine(xyz, xy, K, candidates, inl, r.reshape(3), t.reshape(3), config)
+        if other is None or other[1][2] <= 0:
+            continue
+        key = _support_key(xyz, xy, K, other, config)
+        if key > best_key:
+            best, best_key = other, key
+    return best
+
+
+def _support_key(xyz, xy, K, pose, config: RansacConfig) -> tuple[int, float]:
+    rvec, tvec, inl = pose
+    err = reprojection_errors_sq(K, rvec, tvec, xyz[inl], xy[inl])
+    return len(inl), -float(np.sum(np.minimum(err, config.max_error_sq)))
+
+
 def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig, seed: int = 0,
                            pass_index: int = 0) -> list[Hypothesis]:
     """Object instances in one cluster: up to ``max_objects`` poses, each with at least ``min_inliers``
@@ -109,6 +148,7 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
         refined = consensus_refine(xyz, xy, K, remaining, inl, rvec, tvec, config)
         if refined is None:
             break
+        refined = other_plane_pose(xyz, xy, K, remaining, refined, config)
         rvec, tvec, inl = refined
         if len(inl) < config.min_inliers or tvec[2] <= 0:
             break
