@@ -1,17 +1,87 @@
-"""Model builders: object models made from images of their faces: planar cards, boxes, cylinders (cans)."""
+"""Model builders: object models made from images of their faces: planar cards, boxes, cylinders (cans).
+
+Each face (or each render of a can's label) is described as seen head-on and, by default, as seen
+obliquely too: ``view_features`` adds the SIFT features of simulated tilted views (ASIFT's affine view
+simulation), so that a face seen at 50-70 degrees, where SIFT's own invariance ends, still has model
+features that look like it.
+"""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
 from .config import ExtractionConfig
-from .features import extract_features, to_gray
+from .features import Features, extract_features, to_gray
 from .geometry import rvec_to_matrix
 from .models import Model
 
+# Simulated tilts t = 1 / cos(theta): 45 and 60 degrees; longitudes every 72 / t degrees (ASIFT's sampling).
+VIEW_TILTS = (2 ** 0.5, 2.0)
+
+
+def tilted_views(gray: np.ndarray, tilts: tuple[float, ...] = VIEW_TILTS):
+    """Simulated oblique views of a flat image: for each tilt t and longitude phi, the image turned by phi,
+    blurred across by 0.8 sqrt(t^2 - 1) px against aliasing and squeezed across by 1/t (ASIFT's views).
+
+    Yields (view, valid, back): the view, the mask of its pixels that are all image (eroded, so that no
+    descriptor sees the border), and the 2 x 3 affine map from view pixels back to ``gray``'s.
+    References: J.-M. Morel, G. Yu, "ASIFT: a new framework for fully affine invariant image
+    comparison", SIAM J. Imaging Sciences 2009."""
+    h, w = gray.shape[:2]
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    for t in tilts:
+        sigma = 0.8 * np.sqrt(t * t - 1)
+        taps = 2 * int(np.ceil(3 * sigma)) + 1
+        for phi in np.arange(0.0, 180.0, 72.0 / t):
+            c, s = np.cos(np.radians(phi)), np.sin(np.radians(phi))
+            turned = corners @ np.array([[c, -s], [s, c]]).T
+            lo, hi = turned.min(axis=0), turned.max(axis=0)
+            size = (int(np.ceil(hi[0] - lo[0])), int(np.ceil(hi[1] - lo[1])))
+            turn = np.array([[c, -s, -lo[0] - 0.5], [s, c, -lo[1] - 0.5]])
+            view = cv2.warpAffine(gray, turn, size, flags=cv2.INTER_LINEAR, borderValue=0)
+            valid = cv2.warpAffine(np.full((h, w), 255, np.uint8), turn, size, flags=cv2.INTER_NEAREST)
+            view = cv2.GaussianBlur(view, (taps, 1), sigmaX=sigma, sigmaY=0.1)
+            squeezed = (max(1, int(round(size[0] / t))), size[1])
+            view = cv2.resize(view, squeezed, interpolation=cv2.INTER_LINEAR)
+            valid = cv2.resize(valid, squeezed, interpolation=cv2.INTER_NEAREST)
+            valid = cv2.erode(valid, np.ones((9, 9), np.uint8)) > 0
+            fx = squeezed[0] / size[0]  # resize: x' = (x + 0.5) fx - 0.5
+            squeeze = np.array([[fx, 0, 0.5 * fx - 0.5], [0, 1, 0], [0, 0, 1]])
+            forward = squeeze @ np.vstack([turn, [0, 0, 1]])
+            yield view, valid, cv2.invertAffineTransform(forward[:2])
+
+
+def view_features(gray: np.ndarray, config: ExtractionConfig = ExtractionConfig(),
+                  tilts: tuple[float, ...] = VIEW_TILTS, snap_px: float = 2.0) -> Features:
+    """SIFT features of ``gray`` head-on, plus those of its simulated oblique views (``tilted_views``)
+    mapped back into ``gray``'s pixels. A view's keypoint within ``snap_px`` of a head-on keypoint is the
+    same spot seen obliquely: it takes that keypoint's position exactly, so matching knows the two
+    descriptors for one point (``MatchingConfig.same_point_m``)."""
+    from scipy.spatial import cKDTree
+    head_on = extract_features(gray, config)
+    if not tilts or len(head_on) == 0:
+        return head_on
+    xy, desc = [head_on.xy], [head_on.descriptors]
+    tree = cKDTree(head_on.xy)
+    h, w = gray.shape[:2]
+    for view, valid, back in tilted_views(gray, tilts):
+        f = extract_features(view, config)
+        if len(f) == 0:
+            continue
+        ij = np.rint(f.xy).astype(int)
+        ok = valid[np.clip(ij[:, 1], 0, view.shape[0] - 1), np.clip(ij[:, 0], 0, view.shape[1] - 1)]
+        p = f.xy[ok] @ back[:, :2].T + back[:, 2]
+        inside = (p[:, 0] > -0.5) & (p[:, 0] < w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < h - 0.5)
+        p, d = p[inside], f.descriptors[ok][inside]
+        dist, nearest = tree.query(p)
+        p = np.where((dist <= snap_px)[:, None], head_on.xy[nearest], p)
+        xy.append(p.astype(np.float32))
+        desc.append(d)
+    return Features(np.concatenate(xy), np.concatenate(desc))
+
 
 def build_planar_model(image: np.ndarray, width: float, name: str,
-                       config: ExtractionConfig = ExtractionConfig()) -> Model:
+                       config: ExtractionConfig = ExtractionConfig(), tilts: tuple[float, ...] = VIEW_TILTS) -> Model:
     """A flat card of ``width`` metres whose front face is ``image`` (height = width x aspect).
 
     Model frame: origin at the card centre, x right along the image, y down the image, z = 0 on the card,
@@ -22,7 +92,7 @@ def build_planar_model(image: np.ndarray, width: float, name: str,
     gray = to_gray(image)
     h, w = gray.shape
     scale = width / w
-    features = extract_features(gray, config)
+    features = view_features(gray, config, tilts)
     if len(features) < 10:
         raise ValueError(f"planar model {name}: the image has only {len(features)} SIFT features (need 10)")
     xyz = np.zeros((len(features), 3), np.float32)
@@ -64,7 +134,8 @@ def to_face_aspect(image: np.ndarray, extent: tuple) -> np.ndarray:
     return image if abs(rows - h) <= 1 else cv2.resize(image, (w, rows), interpolation=cv2.INTER_AREA)
 
 
-def build_box_model(faces: dict, size: tuple, name: str, config: ExtractionConfig = ExtractionConfig()) -> Model:
+def build_box_model(faces: dict, size: tuple, name: str, config: ExtractionConfig = ExtractionConfig(),
+                    tilts: tuple[float, ...] = VIEW_TILTS) -> Model:
     """A box of ``size`` (W, H, D) metres from images of its faces (``{"FRONT": image, ...}``; None: no image).
 
     Each image spans its whole face, seen from outside, laid out as ``box_faces`` says.
@@ -79,7 +150,7 @@ def build_box_model(faces: dict, size: tuple, name: str, config: ExtractionConfi
         if faces.get(face) is None:
             continue
         gray = to_face_aspect(to_gray(faces[face]), extent)
-        features = extract_features(gray, config)
+        features = view_features(gray, config, tilts)
         points.append(face_points(features.xy, gray.shape, centre, right, down, extent))
         descriptors.append(features.descriptors)
     if not points or sum(len(p) for p in points) < 10:
@@ -118,7 +189,7 @@ def label_views(label: np.ndarray, radius: float, height: float, views: int):
 
 
 def build_cylinder_model(label: np.ndarray, radius: float, height: float, name: str, views: int = 10,
-                         config: ExtractionConfig = ExtractionConfig()) -> Model:
+                         config: ExtractionConfig = ExtractionConfig(), tilts: tuple[float, ...] = VIEW_TILTS) -> Model:
     """A can of ``radius`` and ``height`` metres whose side is ``label`` (its width spans the circumference).
 
     Model frame: origin at the centre, y along the axis (y = -H/2 the top, the label's first row), the
@@ -131,7 +202,7 @@ def build_cylinder_model(label: np.ndarray, radius: float, height: float, name: 
     from .render import ray_cylinder
     points, descriptors = [], []
     for image, K, rvec, tvec, angle in label_views(label, radius, height, views):
-        features = extract_features(to_gray(image), config)
+        features = view_features(to_gray(image), config, tilts)
         R, t = rvec_to_matrix(rvec), np.asarray(tvec)
         rays = np.column_stack([(features.xy - K[[0, 1], [2, 2]]) / K[[0, 1], [0, 1]], np.ones(len(features))])
         hits, code = ray_cylinder(-R.T @ t, rays @ R, radius, height)

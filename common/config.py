@@ -90,13 +90,16 @@ class MergeConfig:
     Hypotheses left with fewer than ``min_points`` matches or a score under ``min_score`` are dropped, and
     (pose filtering) so is one with more than ``max_inside`` of its matches inside the silhouette of a
     stronger hypothesis of the same model (1.0 turns this off), or whose matches' convex hull covers less
-    than ``min_coverage`` of its projected bounding box (a tiny patch standing for a large object).
+    than ``min_coverage`` of its projected bounding box (a tiny patch standing for a large object), or
+    whose support is missing from more than ``max_missing`` of where its object would show (a look-alike
+    sharing one part of its artwork with what is in view; 1.0 turns this off).
     """
     max_error_sq: float = 4096.0
     min_points: int = 5
     min_score: float = 2.0
     max_inside: float = 1.0
     min_coverage: float = 0.0
+    max_missing: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -111,7 +114,7 @@ class DetectorConfig:
     fine: RansacConfig = field(default_factory=lambda: RansacConfig(
         iterations=100, lm_iterations=500, max_objects=1, min_inliers=8, max_error_sq=5.0))
     filter: MergeConfig = field(default_factory=lambda: MergeConfig(
-        min_points=7, min_score=3.0, max_inside=0.5, min_coverage=0.02))
+        min_points=7, min_score=3.0, max_inside=0.5, min_coverage=0.02, max_missing=1.0))
     seed: int = 0
     threads: int = 2
 

@@ -93,8 +93,8 @@ def other_plane_pose(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates:
     """The better of a plane's two poses. A plane seen small or far is two-fold ambiguous: two poses, one
     tilted each way about the line of sight, project it almost alike, and LM keeps whichever RANSAC's sample
     fell near. When the consensus is planar, both of IPPE's solutions (T. Collins, A. Bartoli, "Infinitesimal
-    plane-based pose estimation", IJCV 2014) are optimised locally as the winner was; the one with more
-    consistent points wins, ties going to the lower reprojection error."""
+    plane-based pose estimation", IJCV 2014) are optimised locally as the winner was, and the one of lowest
+    truncated cost over the cluster's points (MSAC) wins."""
     rvec, tvec, inl = refined
     if not is_planar(xyz[inl]):
         return refined
@@ -102,21 +102,22 @@ def other_plane_pose(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates:
         n, rvecs, tvecs, _ = cv2.solvePnPGeneric(xyz[inl], xy[inl], K, None, flags=cv2.SOLVEPNP_IPPE)
     except cv2.error:
         return refined
-    best, best_key = refined, _support_key(xyz, xy, K, refined, config)
+    best, best_cost = refined, msac_cost(xyz[candidates], xy[candidates], K, rvec, tvec, config.max_error_sq)
     for r, t in zip(rvecs[:n], tvecs[:n]):
         other = consensus_refine(xyz, xy, K, candidates, inl, r.reshape(3), t.reshape(3), config)
         if other is None or other[1][2] <= 0:
             continue
-        key = _support_key(xyz, xy, K, other, config)
-        if key > best_key:
-            best, best_key = other, key
+        cost = msac_cost(xyz[candidates], xy[candidates], K, other[0], other[1], config.max_error_sq)
+        if cost < best_cost:
+            best, best_cost = other, cost
     return best
 
 
-def _support_key(xyz, xy, K, pose, config: RansacConfig) -> tuple[int, float]:
-    rvec, tvec, inl = pose
-    err = reprojection_errors_sq(K, rvec, tvec, xyz[inl], xy[inl])
-    return len(inl), -float(np.sum(np.minimum(err, config.max_error_sq)))
+def msac_cost(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
+              max_error_sq: float) -> float:
+    """Squared reprojection errors truncated at ``max_error_sq``, summed (P. Torr, A. Zisserman, "MLESAC",
+    CVIU 2000): a pose's cost on a set of points, lower is better; outliers count the bound."""
+    return float(np.sum(np.minimum(reprojection_errors_sq(K, rvec, tvec, xyz, xy), max_error_sq)))
 
 
 def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig, seed: int = 0,
