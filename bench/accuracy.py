@@ -71,7 +71,7 @@ def is_held_out(seed: int) -> bool:
 
 # --- cards -----------------------------------------------------------------------------------------------
 
-def picture(seed: int, size: tuple[int, int] = (2000, 1200)) -> np.ndarray:
+def picture(seed: int, size: tuple[int, int] = (2400, 1200)) -> np.ndarray:
     """One large photo-like picture: card-like tiles under strokes and blobs that cross the tiles' borders,
     so crops of it look alike (same palette, same style) and neighbouring crops share content."""
     w, h = size
@@ -92,17 +92,15 @@ def picture(seed: int, size: tuple[int, int] = (2000, 1200)) -> np.ndarray:
     return img
 
 
-def crops(pic: np.ndarray, count: int, rng, overlap: float = 0.25) -> list[np.ndarray]:
-    """``count`` face-sized crops of ``pic`` on a jittered grid: neighbours share up to ``overlap`` of a side."""
+def crops(pic: np.ndarray, count: int, rng) -> list[np.ndarray]:
+    """``count`` face-sized pieces cut from ``pic`` as with scissors: adjacent, sharing no pixel, with the
+    same palette and the strokes that cross their borders."""
     h, w = pic.shape[:2]
     cols, rows = w // FACE[0], h // FACE[1]
-    cells = rng.permutation(cols * rows)[:count]
     out = []
-    for c in cells:
+    for c in rng.permutation(cols * rows)[:count]:
         r, k = divmod(int(c), cols)
-        x = int(np.clip(k * FACE[0] + rng.uniform(-overlap, overlap) * FACE[0], 0, w - FACE[0]))
-        y = int(np.clip(r * FACE[1] + rng.uniform(-overlap, overlap) * FACE[1], 0, h - FACE[1]))
-        out.append(np.ascontiguousarray(pic[y:y + FACE[1], x:x + FACE[0]]))
+        out.append(np.ascontiguousarray(pic[r * FACE[1]:(r + 1) * FACE[1], k * FACE[0]:(k + 1) * FACE[0]]))
     return out
 
 
@@ -187,10 +185,12 @@ def random_box(rng, face_seed: int) -> Box:
 
 
 def random_can(rng, face_seed: int) -> Cylinder:
+    """A can whose label is three card faces side by side (as densely printed as a card)."""
     radius, height = float(rng.uniform(0.025, 0.05)), float(rng.uniform(0.08, 0.18))
     wl = 900
-    return Cylinder(card_face(face_seed, wl, max(60, int(wl * height / (2 * np.pi * radius)))), radius, height,
-                    tuple(int(v) for v in rng.integers(100, 230, 3)))
+    hl = max(60, int(wl * height / (2 * np.pi * radius)))
+    label = np.hstack([card_face(face_seed + 10 * j, wl // 3, hl) for j in range(3)])
+    return Cylinder(label, radius, height, tuple(int(v) for v in rng.integers(100, 230, 3)))
 
 
 def build_solid(shape, name: str) -> Model:
@@ -477,14 +477,27 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def run(suites: list[str], seeds: list[int], out: Path, config: DetectorConfig = DetectorConfig(),
-        scenes: int = SCENES_PER_WORLD) -> tuple[Path, list[dict]]:
-    """Every (suite, seed) world; writes accuracy.md, accuracy.json and accuracy.png into ``out``."""
+        scenes: int = SCENES_PER_WORLD, jobs: int = 1) -> tuple[Path, list[dict]]:
+    """Every (suite, seed) world, on ``jobs`` processes; writes accuracy.md, accuracy.json and accuracy.png
+    into ``out``. The results do not depend on ``jobs``."""
     out.mkdir(parents=True, exist_ok=True)
-    t0, frames = time.perf_counter(), []
+    t0 = time.perf_counter()
     worlds = [(s, seed) for s in suites for seed in seeds]
-    for i, (suite, seed) in enumerate(worlds):
-        progress(f"accuracy {suite} seed {seed} ({i + 1}/{len(worlds)}), {time.perf_counter() - t0:.0f} s")
-        frames += run_world(suite, seed, config, scenes)
+    results: dict[tuple, list[dict]] = {}
+    if jobs > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(run_world, suite, seed, config, scenes): (suite, seed) for suite, seed in worlds}
+            for future in as_completed(futures):
+                results[futures[future]] = future.result()
+                progress(f"accuracy {len(results)}/{len(worlds)} worlds ({futures[future][0]} seed "
+                         f"{futures[future][1]}), {time.perf_counter() - t0:.0f} s")
+    else:
+        for i, (suite, seed) in enumerate(worlds):
+            progress(f"accuracy {suite} seed {seed} ({i + 1}/{len(worlds)}), {time.perf_counter() - t0:.0f} s")
+            results[suite, seed] = run_world(suite, seed, config, scenes)
+    frames = [f for w in worlds for f in results[w]]
     (out / "accuracy.json").write_text(json.dumps({"seeds": seeds, "suites": suites, "frames": frames,
                                                    "targets": targets(frames)}, indent=1, default=float))
     path = out / "accuracy.md"
@@ -501,6 +514,6 @@ def cmd_accuracy(args) -> int:
         from common.config import parse_set_options
         config = config.with_overrides(parse_set_options(args.set))
     out = Path(args.out) if args.out else RESULTS / ("accuracy" if all(is_held_out(s) for s in seeds) else "accuracy-tuning")
-    path, _ = run(suites, seeds, out, config, args.scenes)
+    path, _ = run(suites, seeds, out, config, args.scenes, args.jobs)
     print(path.read_text())
     return 0

@@ -65,6 +65,7 @@ def add_commands(subparsers) -> None:
                    help="accuracy: 'held-out' (1000-1007), 'tuning' (0-7), or e.g. '1000-1015' or '3,5' "
                         "(seeds from 1000 on are held out)")
     p.add_argument("--scenes", type=int, default=4, help="accuracy: scenes per seed")
+    p.add_argument("--jobs", type=int, default=1, help="accuracy: worlds run side by side in this many processes")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="accuracy: a detector parameter, as for moped detect")
     p.add_argument("--quick", action="store_true", help="a small version of each benchmark (minutes)")

@@ -39,7 +39,7 @@ def single_pass(detector: Detector, image: np.ndarray) -> DetectionResult:
     t.append(time.perf_counter())
     poses = estimate_poses(clusters, K, one, cfg.seed, pass_index=0, pool=detector.pool)
     t.append(time.perf_counter())
-    final = filter_poses(matches, poses, K, cfg.filter, detector.corners, detector.points)
+    final = filter_poses(matches, poses, K, cfg.filter, detector.corners)
     objects = _detections(detector.db.names, matches, final, K, cfg.fine.max_error_sq)
     t.append(time.perf_counter())
     steps = ("extract", "match", "cluster", "pose", "filter")
@@ -89,7 +89,6 @@ class BinaryDetector:
             half = np.array([width / 2, h * s / 2, 0.0])
             box = Model(name, np.zeros((0, 3)), np.zeros((0, 128)), np.stack([-half, half]))
             self.corners.append(box.bbox_corners())
-        self.model_points = points
         self.points = np.concatenate(points)
         self.descriptors = np.concatenate(descs)
         self.model_of_row = np.concatenate(rows)
@@ -116,13 +115,13 @@ class BinaryDetector:
         model = self.model_of_row[r]
         order = np.lexsort((qi, model))
         qi, r, model = qi[order].astype(np.int32), r[order], model[order]
-        matches = Matches(qi, r, model, xy[qi], self.points[r], xy)
+        matches = Matches(qi, r, model, xy[qi], self.points[r])
         t.append(time.perf_counter())
         clusters = cluster_matches(matches, cfg.clustering)
         coarse = estimate_poses(clusters, K, cfg.coarse, cfg.seed, pass_index=0)
         merged = merge_clusters(matches, coarse, K, cfg.merge)
         fine = estimate_poses(merged, K, cfg.fine, cfg.seed, pass_index=1)
-        final = filter_poses(matches, fine, K, cfg.filter, self.corners, self.model_points)
+        final = filter_poses(matches, fine, K, cfg.filter, self.corners)
         objects = _detections(self.names, matches, final, K, cfg.fine.max_error_sq)
         t.append(time.perf_counter())
         return DetectionResult(objects, {s: (b - a) * 1000 for s, a, b in zip(("extract", "match", "pose"), t, t[1:])},

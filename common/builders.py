@@ -17,6 +17,8 @@ from .models import Model
 
 # Simulated tilts t = 1 / cos(theta): 45 and 60 degrees; longitudes every 72 / t degrees (ASIFT's sampling).
 VIEW_TILTS = (2 ** 0.5, 2.0)
+# Simulated distances: the face head-on at these scales, as a camera far away samples it.
+VIEW_SCALES = (0.5, 0.25)
 
 
 def tilted_views(gray: np.ndarray, tilts: tuple[float, ...] = VIEW_TILTS):
@@ -51,20 +53,36 @@ def tilted_views(gray: np.ndarray, tilts: tuple[float, ...] = VIEW_TILTS):
             yield view, valid, cv2.invertAffineTransform(forward[:2])
 
 
+def scaled_views(gray: np.ndarray, scales: tuple[float, ...] = VIEW_SCALES):
+    """The image head-on at each scale (area-averaged, as a far camera's pixels average it); yields (view,
+    valid, back) like ``tilted_views``."""
+    h, w = gray.shape[:2]
+    for s in scales:
+        size = (max(8, int(round(w * s))), max(8, int(round(h * s))))
+        fx, fy = size[0] / w, size[1] / h
+        view = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+        valid = np.ones(view.shape[:2], bool)
+        back = np.array([[1 / fx, 0, 0.5 / fx - 0.5], [0, 1 / fy, 0.5 / fy - 0.5]])  # x = (x' + 0.5) / f - 0.5
+        yield view, valid, back
+
+
 def view_features(gray: np.ndarray, config: ExtractionConfig = ExtractionConfig(),
-                  tilts: tuple[float, ...] = VIEW_TILTS, snap_px: float = 2.0) -> Features:
-    """SIFT features of ``gray`` head-on, plus those of its simulated oblique views (``tilted_views``)
-    mapped back into ``gray``'s pixels. A view's keypoint within ``snap_px`` of a head-on keypoint is the
-    same spot seen obliquely: it takes that keypoint's position exactly, so matching knows the two
-    descriptors for one point (``MatchingConfig.same_point_m``)."""
+                  tilts: tuple[float, ...] = VIEW_TILTS, scales: tuple[float, ...] = VIEW_SCALES,
+                  snap_px: float = 2.0) -> Features:
+    """SIFT features of ``gray`` head-on, plus those of its simulated oblique views (``tilted_views``) and
+    distant views (``scaled_views``), mapped back into ``gray``'s pixels. A view's keypoint within
+    ``snap_px`` view pixels of a head-on keypoint is the same spot seen another way: it takes that
+    keypoint's position exactly, so matching knows the descriptors for one point
+    (``MatchingConfig.same_point_m``)."""
     from scipy.spatial import cKDTree
     head_on = extract_features(gray, config)
-    if not tilts or len(head_on) == 0:
+    if not (tilts or scales) or len(head_on) == 0:
         return head_on
     xy, desc = [head_on.xy], [head_on.descriptors]
     tree = cKDTree(head_on.xy)
     h, w = gray.shape[:2]
-    for view, valid, back in tilted_views(gray, tilts):
+    views = list(tilted_views(gray, tilts)) + list(scaled_views(gray, scales))
+    for view, valid, back in views:
         f = extract_features(view, config)
         if len(f) == 0:
             continue
@@ -74,7 +92,7 @@ def view_features(gray: np.ndarray, config: ExtractionConfig = ExtractionConfig(
         inside = (p[:, 0] > -0.5) & (p[:, 0] < w - 0.5) & (p[:, 1] > -0.5) & (p[:, 1] < h - 0.5)
         p, d = p[inside], f.descriptors[ok][inside]
         dist, nearest = tree.query(p)
-        p = np.where((dist <= snap_px)[:, None], head_on.xy[nearest], p)
+        p = np.where((dist <= snap_px * np.sqrt(abs(np.linalg.det(back[:, :2]))))[:, None], head_on.xy[nearest], p)
         xy.append(p.astype(np.float32))
         desc.append(d)
     return Features(np.concatenate(xy), np.concatenate(desc))

@@ -19,12 +19,15 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class ExtractionConfig:
-    """OpenCV SIFT parameters (OpenCV's defaults; ``nfeatures = 0`` keeps every keypoint)."""
+    """OpenCV SIFT parameters (OpenCV's defaults, ``nfeatures = 0`` keeps every keypoint), except
+    ``precise_upscale``: OpenCV's doubled first octave places every keypoint a quarter pixel right of and
+    below where it is (measured: +0.25 px in x and y at any scale); its precise upscaling does not."""
     nfeatures: int = 0
     n_octave_layers: int = 3
     contrast_threshold: float = 0.04
     edge_threshold: float = 10.0
     sigma: float = 1.6
+    precise_upscale: bool = True
 
 
 @dataclass(frozen=True)
@@ -66,12 +69,20 @@ class ClusteringConfig:
     max_iterations: int = 100
 
 
+# A plane's pose is reported when it is at least 99 times likelier than its mirror: 2 ln 99. With the two
+# equally likely beforehand, the reported one is then the right one with probability 0.99 or more.
+MIRROR_EVIDENCE = 9.19
+
+
 @dataclass(frozen=True)
 class RansacConfig:
     """One RANSAC + Levenberg-Marquardt pass over clusters.
 
     ``max_error_sq`` is the squared reprojection error (px^2) under which a correspondence is consistent;
     a hypothesis needs at least ``min_inliers`` of them. ``max_objects`` hypotheses are sought per cluster.
+    A planar consensus whose mirror pose (the other IPPE solution) is more than ``max_ambiguity_deg`` away
+    and less than ``min_evidence`` worse (twice the log-likelihood ratio, ``pose.plane_ambiguity``) is
+    two-fold ambiguous and gives no hypothesis (``min_evidence`` 0 turns this off).
     """
     iterations: int = 100
     lm_iterations: int = 200
@@ -79,6 +90,8 @@ class RansacConfig:
     min_inliers: int = 7
     max_error_sq: float = 10.0
     confidence: float = 0.99
+    min_evidence: float = 0.0
+    max_ambiguity_deg: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -90,16 +103,13 @@ class MergeConfig:
     Hypotheses left with fewer than ``min_points`` matches or a score under ``min_score`` are dropped, and
     (pose filtering) so is one with more than ``max_inside`` of its matches inside the silhouette of a
     stronger hypothesis of the same model (1.0 turns this off), or whose matches' convex hull covers less
-    than ``min_coverage`` of its projected bounding box (a tiny patch standing for a large object), or
-    whose support is missing from more than ``max_missing`` of where its object would show (a look-alike
-    sharing one part of its artwork with what is in view; 1.0 turns this off).
+    than ``min_coverage`` of its projected bounding box (a tiny patch standing for a large object).
     """
     max_error_sq: float = 4096.0
     min_points: int = 5
     min_score: float = 2.0
     max_inside: float = 1.0
     min_coverage: float = 0.0
-    max_missing: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -112,9 +122,10 @@ class DetectorConfig:
     coarse: RansacConfig = field(default_factory=RansacConfig)
     merge: MergeConfig = field(default_factory=MergeConfig)
     fine: RansacConfig = field(default_factory=lambda: RansacConfig(
-        iterations=100, lm_iterations=500, max_objects=1, min_inliers=8, max_error_sq=5.0))
+        iterations=100, lm_iterations=500, max_objects=1, min_inliers=8, max_error_sq=5.0,
+        min_evidence=MIRROR_EVIDENCE))
     filter: MergeConfig = field(default_factory=lambda: MergeConfig(
-        min_points=7, min_score=3.0, max_inside=0.5, min_coverage=0.02, max_missing=1.0))
+        min_points=7, min_score=3.0, max_inside=0.5, min_coverage=0.02))
     seed: int = 0
     threads: int = 2
 

@@ -34,7 +34,7 @@ class Features:
 def _sift(config: ExtractionConfig):
     return cv2.SIFT_create(nfeatures=config.nfeatures, nOctaveLayers=config.n_octave_layers,
                            contrastThreshold=config.contrast_threshold, edgeThreshold=config.edge_threshold,
-                           sigma=config.sigma)
+                           sigma=config.sigma, enable_precise_upscale=config.precise_upscale)
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import hashlib
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -38,21 +38,18 @@ _TREE_SEED = 20100503  # any constant: trees depend on the database alone
 @dataclass
 class Matches:
     """Correspondences of one image: feature ``query`` index, database ``row``, its ``model`` index,
-    image point ``xy`` (M, 2) float32 and object point ``xyz`` (M, 3) float32. Sorted by (model, query).
-    ``scene_xy`` (F, 2) float32 holds every keypoint of the image, matched or not: pose filtering checks
-    a hypothesis against the texture it should explain (empty: that check is skipped)."""
+    image point ``xy`` (M, 2) float32 and object point ``xyz`` (M, 3) float32. Sorted by (model, query)."""
     query: np.ndarray
     row: np.ndarray
     model: np.ndarray
     xy: np.ndarray
     xyz: np.ndarray
-    scene_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
 
     def __len__(self) -> int:
         return len(self.query)
 
     def subset(self, idx: np.ndarray) -> "Matches":
-        return Matches(self.query[idx], self.row[idx], self.model[idx], self.xy[idx], self.xyz[idx], self.scene_xy)
+        return Matches(self.query[idx], self.row[idx], self.model[idx], self.xy[idx], self.xyz[idx])
 
 
 class MatchIndex:
@@ -285,7 +282,7 @@ def match_features(features: Features, index: MatchIndex) -> Matches:
     db = index.db
     if len(features) == 0 or len(db.descriptors) < 2:
         return Matches(np.zeros(0, np.int32), np.zeros(0, np.int64), np.zeros(0, np.int32),
-                       np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32), features.xy)
+                       np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32))
     mode = index.config.mode
     if mode == "moped":
         qi, rows = _match_moped(index, features.descriptors, index.config.k)
@@ -300,4 +297,4 @@ def match_features(features: Features, index: MatchIndex) -> Matches:
     model = db.model_of_row[rows]
     order = np.lexsort((qi, model))
     qi, rows, model = qi[order].astype(np.int32), rows[order], model[order].astype(np.int32)
-    return Matches(qi, rows, model, features.xy[qi], db.points[rows], features.xy)
+    return Matches(qi, rows, model, features.xy[qi], db.points[rows])

@@ -80,59 +80,6 @@ def coverage(K: np.ndarray, h: Hypothesis, corners: np.ndarray, uv: np.ndarray) 
     return float(support / max(cv2.contourArea(hull.astype(np.float32)), 1e-9))
 
 
-def missing_support(K: np.ndarray, h: Hypothesis, points: np.ndarray, support_xy: np.ndarray,
-                    cells: int = 4, expect: float = 3.0) -> float:
-    """The share of its object's image where a hypothesis' support is missing, by the model's points.
-
-    The model's points that project into the frame (taken as 2 cx + 1 by 2 cy + 1 pixels) show where the
-    object would be; the rectangle around them is cut into ``cells`` x ``cells`` cells. At the
-    hypothesis' own rate (its support over those points), a cell where ``expect`` or more supporting
-    points were due and none came is missing. Returns the missing cells' model points over all of them.
-
-    A present, visible object is matched all over; a look-alike that shares one part of its artwork with
-    what is in view (two crops of one picture) is matched on that part alone, and where the rest of it
-    would show, the image holds something else, or nothing. An object more than half hidden misses as
-    much, and is not clearly visible either."""
-    proj, z = project_points(K, h.rvec, h.tvec, points)
-    w, hgt = 2 * K[0, 2] + 1, 2 * K[1, 2] + 1
-    proj = proj[(z > 0) & (proj[:, 0] >= 0) & (proj[:, 0] < w) & (proj[:, 1] >= 0) & (proj[:, 1] < hgt)]
-    if len(proj) == 0:
-        return 1.0
-    lo, hi = proj.min(axis=0), proj.max(axis=0)
-    span = np.maximum(hi - lo, 1e-9)
-
-    def cell_counts(p: np.ndarray) -> np.ndarray:
-        ij = np.floor((p - lo) / span * cells).astype(np.int64)
-        inside = np.all((ij >= 0) & (ij <= cells), axis=1)
-        ij = np.minimum(ij[inside], cells - 1)
-        return np.bincount(ij[:, 0] * cells + ij[:, 1], minlength=cells * cells)
-
-    n_model, n_support = cell_counts(proj), cell_counts(_distinct(support_xy))
-    rate = min(1.0, n_support.sum() / n_model.sum())
-    missing = (n_support == 0) & (rate * n_model >= expect)
-    return float(n_model[missing].sum() / n_model.sum())
-
-
-def _keys(xy: np.ndarray) -> np.ndarray:
-    """Exact (x, y) float32 pairs as int64 keys."""
-    return np.ascontiguousarray(xy, dtype=np.float32).view(np.int64).reshape(-1)
-
-
-def _distinct(xy: np.ndarray) -> np.ndarray:
-    """Distinct image positions: SIFT gives one keypoint a descriptor per orientation."""
-    xy = np.ascontiguousarray(xy, dtype=np.float32).reshape(-1, 2)
-    _, first = np.unique(_keys(xy), return_index=True)
-    return xy[np.sort(first)]
-
-
-def drop_unsupported(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray, points: list[np.ndarray],
-                     max_missing: float) -> list[Hypothesis]:
-    """Drop a hypothesis whose support is missing from more than ``max_missing`` of where its object would
-    show (``missing_support``)."""
-    return [h for h in hypotheses
-            if missing_support(K, h, points[h.model], matches.xy[h.support]) <= max_missing]
-
-
 def inside_silhouette(K: np.ndarray, h: Hypothesis, corners: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Which image points ``uv`` lie inside the hypothesis' silhouette."""
     hull = silhouette(K, h, corners)
@@ -176,8 +123,7 @@ def drop_shared(matches: Matches, hypotheses: list[Hypothesis], min_points: int)
 
 
 def filter_poses(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,
-                 config: MergeConfig, corners: list[np.ndarray] | None = None,
-                 points: list[np.ndarray] | None = None) -> list[Hypothesis]:
+                 config: MergeConfig, corners: list[np.ndarray] | None = None) -> list[Hypothesis]:
     """Step 7: the final objects, after duplicate hypotheses of one instance are merged away and look-alikes
     living on a stronger object's image features are dropped; given the models' bounding-box ``corners``,
     hypotheses whose support covers too little of their silhouette, or lies inside a stronger one's
@@ -187,8 +133,6 @@ def filter_poses(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,
         final = [h for h in final
                  if coverage(K, h, corners[h.model], matches.xy[h.support].astype(np.float64)) >= config.min_coverage]
     final = drop_shared(matches, final, config.min_points)
-    if points is not None and config.max_missing < 1.0:
-        final = drop_unsupported(matches, final, K, points, config.max_missing)
     if corners is None or config.max_inside >= 1.0:
         return final
     return drop_explained(matches, final, K, corners, config.max_inside)

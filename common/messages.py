@@ -65,7 +65,6 @@ class MatchesMsg:
     xyz: np.ndarray
     timings_ms: dict = field(default_factory=dict)
     stamps: dict = field(default_factory=dict)
-    scene_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # every keypoint
 
 
 @dataclass

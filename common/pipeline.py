@@ -74,7 +74,6 @@ class Detector:
         self.config = config
         self.index = MatchIndex(db, config.matching)
         self.corners = [m.bbox_corners() for m in db.models]
-        self.points = [m.points for m in db.models]
         self.pool = ThreadPoolExecutor(config.threads) if config.threads > 1 else None
 
     def detect(self, image: np.ndarray) -> DetectionResult:
@@ -101,7 +100,7 @@ class Detector:
         lap("merge")
         fine = estimate_poses(merged, K, cfg.fine, cfg.seed, pass_index=1, pool=self.pool)
         lap("fine")
-        final = filter_poses(matches, fine, K, cfg.filter, self.corners, self.points)
+        final = filter_poses(matches, fine, K, cfg.filter, self.corners)
         objects = to_detections(self.db, matches, final, K, cfg.fine.max_error_sq)
         lap("filter")
         counts = {"features": len(features), "matches": len(matches),

@@ -17,7 +17,7 @@ import numpy as np
 
 from .clustering import Cluster
 from .config import RansacConfig
-from .geometry import reprojection_errors_sq
+from .geometry import reprojection_errors_sq, rotation_angle_deg, rvec_to_matrix
 
 
 @dataclass
@@ -113,11 +113,49 @@ def other_plane_pose(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates:
     return best
 
 
+def plane_ambiguity(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
+                    config: RansacConfig) -> tuple[float, float]:
+    """How well the points ``xyz`` -> ``xy`` (the consensus of the pose ``rvec``, ``tvec``, optimised on
+    them) tell a plane's two poses apart: (evidence, angle). The mirror is whichever of IPPE's two
+    solutions, refined by LM on the points, ends farthest from the pose; ``angle`` (degrees) is the
+    rotation between the two, ``evidence`` the mirror's cost (``msac_cost``) less the pose's over the noise
+    variance: twice the log-likelihood ratio of the two under Gaussian noise. (inf, 0) when the points
+    are not planar or LM from both solutions comes back to the pose (the mirror is no minimum)."""
+    if not is_planar(xyz) or len(xyz) < 7:
+        return float("inf"), 0.0
+    try:
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(xyz, xy, K, None, flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error:
+        return float("inf"), 0.0
+    own = msac_cost(xyz, xy, K, rvec, tvec, config.max_error_sq)
+    # The noise variance from the median squared residual (a 2-D Gaussian's is 2 ln 2 sigma^2), robust to
+    # the few consensus points near the error bound; at least (0.2 px)^2, SIFT's own precision.
+    variance = max(float(np.median(reprojection_errors_sq(K, rvec, tvec, xyz, xy))) / (2 * np.log(2)), 0.04)
+    R = rvec_to_matrix(rvec)
+    mirrors = []
+    for r, t in zip(rvecs[:n], tvecs[:n]):
+        r, t = refine_pose(xyz, xy, K, r.reshape(3), t.reshape(3), config.lm_iterations)
+        if t[2] > 0:
+            mirrors.append((rotation_angle_deg(R, rvec_to_matrix(r)), r, t))
+    if not mirrors or max(m[0] for m in mirrors) < 1.0:
+        return float("inf"), 0.0  # both solutions lead back to the pose: no mirror minimum
+    angle, r, t = max(mirrors, key=lambda m: m[0])
+    return (msac_cost(xyz, xy, K, r, t, config.max_error_sq) - own) / variance, angle
+
+
 def msac_cost(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
               max_error_sq: float) -> float:
     """Squared reprojection errors truncated at ``max_error_sq``, summed (P. Torr, A. Zisserman, "MLESAC",
     CVIU 2000): a pose's cost on a set of points, lower is better; outliers count the bound."""
     return float(np.sum(np.minimum(reprojection_errors_sq(K, rvec, tvec, xyz, xy), max_error_sq)))
+
+
+def is_mirror_ambiguous(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
+                        config: RansacConfig) -> bool:
+    """Whether a planar consensus cannot tell its pose from the mirror pose: the mirror is more than
+    ``max_ambiguity_deg`` away and less than ``min_evidence`` less likely (``plane_ambiguity``)."""
+    evidence, angle = plane_ambiguity(xyz, xy, K, rvec, tvec, config)
+    return angle > config.max_ambiguity_deg and evidence < config.min_evidence
 
 
 def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig, seed: int = 0,
@@ -153,6 +191,9 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
         rvec, tvec, inl = refined
         if len(inl) < config.min_inliers or tvec[2] <= 0:
             break
+        if config.min_evidence > 0 and is_mirror_ambiguous(xyz[inl], xy[inl], K, rvec, tvec, config):
+            remaining = np.setdiff1d(remaining, inl, assume_unique=True)
+            continue  # neither of the plane's two poses is reported
         found.append(Hypothesis(cluster.model, rvec, tvec, cluster.idx[inl]))
         remaining = np.setdiff1d(remaining, inl, assume_unique=True)
     return found

@@ -1,7 +1,7 @@
 """The embedded default input: a short synthetic sequence of planar cards, made here, nothing downloaded.
 
 Three card models (``moped model build planar`` on generated textures) and eight frames of a camera sliding
-past the cards, written once to a cache folder (``$XDG_CACHE_HOME/moped-flow/demo-v1``, else ``~/.cache``).
+past the cards, written once to a cache folder (``$XDG_CACHE_HOME/moped-flow/demo-v2``, else ``~/.cache``).
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from common.camera import Camera
 from common.models import write_native_model
 from common.synthetic import CardPlacement, card_texture, render_scene
 
-VERSION = "demo-v1"
+VERSION = "demo-v2"  # v2: models with simulated oblique views
 CAMERA = Camera(700.0, 700.0, 320.0, 240.0, width=640, height=480)
 CARDS = [  # (texture seed, width m, rvec, position on the table plane)
     (11, 0.16, (0.35, 0.15, 0.05), (-0.12, -0.02, 0.62)),

@@ -12,7 +12,6 @@ def run(spec: NodeSpec) -> None:
     config, camera = spec.detector_config(), spec.camera_model()
     db, _ = load_database(spec.models)  # its faulty files are logged by the matching stage
     corners = [m.bbox_corners() for m in db.models]
-    points = [m.points for m in db.models]
     node = Node(spec)
     collector = PassCollector(node, "fine")
     node.announce()
@@ -25,7 +24,7 @@ def run(spec: NodeSpec) -> None:
         plan, matches = state["plan"], matches_from(state["matches"])
         fine_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
         t0 = time.perf_counter()
-        final = filter_poses(matches, collector.hypotheses(state), camera.K, config.filter, corners, points)
+        final = filter_poses(matches, collector.hypotheses(state), camera.K, config.filter, corners)
         objects = to_detections(db, matches, final, camera.K, config.fine.max_error_sq)
         ms = (time.perf_counter() - t0) * 1000
         node.put(node.topics.detections, Detections(

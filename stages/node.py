@@ -358,4 +358,4 @@ class PassCollector:
 
 def matches_from(msg):
     from common.matching import Matches
-    return Matches(msg.query, msg.row, msg.model, msg.xy, msg.xyz, msg.scene_xy)
+    return Matches(msg.query, msg.row, msg.model, msg.xy, msg.xyz)

@@ -1,0 +1,112 @@
+"""Accuracy on objects and views nobody tuned on (``bench.accuracy``): the issue's targets on one fixed
+held-out seed, and the pieces that make them: simulated views, SIFT without its quarter-pixel bias,
+a ratio test that knows repeats of a point, and a plane's mirror pose."""
+import cv2
+import numpy as np
+import pytest
+
+from bench.accuracy import HELD_OUT_FROM, is_held_out, run_world, targets
+from bench.scenes import card_face
+from common.builders import scaled_views, tilted_views, view_features
+from common.config import DetectorConfig, MatchingConfig, RansacConfig
+from common.features import Features, extract_features, to_gray
+from common.geometry import project_points
+from common.matching import MatchIndex, match_features
+from common.models import Model, ModelDatabase
+from common.pose import plane_ambiguity, refine_pose
+
+HELD_OUT_SEED = HELD_OUT_FROM  # the first held-out seed, fixed before it was ever run
+
+
+@pytest.fixture(scope="module")
+def held_out_frames():
+    assert is_held_out(HELD_OUT_SEED)
+    return run_world("cards", HELD_OUT_SEED) + run_world("objects", HELD_OUT_SEED)
+
+
+def test_held_out_seed_meets_every_accuracy_target(held_out_frames):
+    rows = targets(held_out_frames)
+    assert {r["condition"] for r in rows} >= {"planar cards, at least 80 px wide, tilt up to 60 deg",
+                                               "boxes and cans, within 1 cm and 3 deg"}
+    for r in rows:
+        print(f"{r['condition']}: recall {r['found']}/{r['instances']}, "
+              f"precision {r['detections'] - r['false']}/{r['detections']}")
+    assert all(r["met"] for r in rows), [r for r in rows if not r["met"]]
+
+
+def test_simulated_views_map_every_pixel_back_to_where_it_was():
+    dot = np.zeros((300, 400), np.uint8)
+    cv2.circle(dot, (123, 77), 3, 255, -1)
+    views = list(tilted_views(dot)) + list(scaled_views(dot))
+    assert len(views) == 4 + 5 + 2  # t = sqrt 2 every 51 degrees, t = 2 every 36, two distances
+
+    def centroid(image):
+        w = image.astype(np.float64)
+        yy, xx = np.mgrid[0:image.shape[0], 0:image.shape[1]]
+        return np.array([(w * xx).sum(), (w * yy).sum()]) / w.sum()
+
+    truth = centroid(dot)
+    for view, valid, back in views:
+        centre = centroid(view)
+        # within a fifth of a view pixel (measured in the face's pixels)
+        assert np.linalg.norm(back @ [*centre, 1.0] - truth) < 0.2 * np.sqrt(abs(np.linalg.det(back[:, :2])))
+        assert valid[int(round(centre[1])), int(round(centre[0]))]
+
+
+def test_sift_keypoints_carry_no_quarter_pixel_bias():
+    """The same face at half size: matched keypoints land where the scaling puts them (OpenCV's default
+    upscaling puts them 0.125 px off at this scale, 0.25 x (1 - scale))."""
+    gray = to_gray(card_face(7))
+    small = cv2.resize(gray, (200, 150), interpolation=cv2.INTER_AREA)
+    a, b = extract_features(gray), extract_features(small)
+    matches = cv2.BFMatcher().knnMatch(b.descriptors.astype(np.float32), a.descriptors.astype(np.float32), k=2)
+    res = np.array([b.xy[m.queryIdx] - ((a.xy[m.trainIdx] + 0.5) * 0.5 - 0.5)
+                    for m, n in matches if m.distance < 0.7 * n.distance])
+    res = res[np.linalg.norm(res, axis=1) < 2]
+    assert len(res) > 50
+    assert np.all(np.abs(res.mean(axis=0)) < 0.04), res.mean(axis=0)
+
+
+def test_ratio_test_counts_a_point_seen_twice_as_one_point():
+    """A model holding one point twice (a head-on and an oblique descriptor) still matches it; a model of
+    two distinct points with the same descriptors does not (the ratio test's ambiguity)."""
+    rng = np.random.default_rng(3)
+    desc = rng.integers(0, 60, (50, 128)).astype(np.uint8)
+    near = np.clip(desc.astype(int) + rng.integers(-2, 3, desc.shape), 0, 255).astype(np.uint8)
+    points = rng.uniform(-0.1, 0.1, (50, 3)).astype(np.float32)
+    twice = Model("twice", np.vstack([points, points]), np.vstack([desc, near]))
+    apart = Model("apart", np.vstack([points, points + 0.05]), np.vstack([desc, near]))
+    between = np.rint((desc.astype(float) + near) / 2).astype(np.uint8)  # as close to desc as to near
+    query = Features(rng.uniform(0, 600, (50, 2)).astype(np.float32), between)
+    config = MatchingConfig(index="kdtree", checks=512)
+    assert len(match_features(query, MatchIndex(ModelDatabase([twice]), config))) == 50
+    assert len(match_features(query, MatchIndex(ModelDatabase([apart]), config))) == 0
+
+
+def test_view_features_keep_a_faces_spots_at_their_head_on_positions():
+    gray = to_gray(card_face(11))
+    head_on, views = extract_features(gray), view_features(gray)
+    assert len(views) > 4 * len(head_on)
+    at_head_on = np.isin(views.xy.view(np.int64).ravel(), head_on.xy.view(np.int64).ravel())
+    assert 0.2 < at_head_on.mean() < 1.0  # many oblique descriptors are snapped onto head-on spots
+
+
+def test_a_distant_planes_mirror_pose_is_told_apart_only_when_perspective_shows_it():
+    """15 points of a card tilted 30 degrees, with 0.4 px noise: seen 600 px wide the other IPPE pose is no
+    minimum at all (LM from it comes back to the pose) or far less likely; seen 50 px wide the two fit
+    alike, 60 degrees apart."""
+    K = np.array([[1100.0, 0, 640], [0, 1100.0, 360], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    xyz = np.column_stack([rng.uniform(-0.05, 0.05, (15, 2)), np.zeros(15)])
+    rvec = np.array([np.radians(30), 0.0, 0.0])
+    config = RansacConfig(max_error_sq=5.0)
+    found = {}
+    for width_px in (600, 50):
+        tvec = np.array([0.0, 0.0, 1100.0 * 0.1 / width_px])
+        uv, _ = project_points(K, rvec, tvec, xyz)
+        uv += rng.normal(0, 0.4, uv.shape)
+        fitted = refine_pose(xyz, uv, K, rvec, tvec, 100)  # as the pipeline's pose is
+        found[width_px] = plane_ambiguity(xyz, uv, K, *fitted, config)
+    assert found[600][0] > 1000
+    evidence, angle = found[50]
+    assert evidence < DetectorConfig().fine.min_evidence and 50 < angle < 70
