@@ -80,6 +80,12 @@ def consensus_refine(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates:
     return rvec, tvec, consensus
 
 
+def distinct_points(xy: np.ndarray) -> int:
+    """How many distinct image positions ``xy`` holds: SIFT gives one keypoint a descriptor per orientation,
+    and each may match, but one keypoint is one piece of evidence."""
+    return len(np.unique(np.ascontiguousarray(xy, dtype=np.float32).view(np.int64)))
+
+
 def is_planar(xyz: np.ndarray, tolerance: float = 0.01) -> bool:
     """Whether points (N, 3) lie on one plane: their thinnest spread under ``tolerance`` of their widest."""
     if len(xyz) < 4:
@@ -189,7 +195,7 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
             break
         refined = other_plane_pose(xyz, xy, K, remaining, refined, config)
         rvec, tvec, inl = refined
-        if len(inl) < config.min_inliers or tvec[2] <= 0:
+        if distinct_points(xy[inl]) < config.min_inliers or tvec[2] <= 0:
             break
         if config.min_evidence > 0 and is_mirror_ambiguous(xyz[inl], xy[inl], K, rvec, tvec, config):
             remaining = np.setdiff1d(remaining, inl, assume_unique=True)
