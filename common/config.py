@@ -19,15 +19,19 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class ExtractionConfig:
-    """OpenCV SIFT parameters (OpenCV's defaults, ``nfeatures = 0`` keeps every keypoint), except
+    """OpenCV SIFT parameters (OpenCV's defaults; ``nfeatures = 0`` keeps every keypoint).
+
     ``precise_upscale``: OpenCV's doubled first octave places every keypoint a quarter pixel right of and
-    below where it is (measured: +0.25 px in x and y at any scale); its precise upscaling does not."""
+    below where it is (measured: +0.25 px in x and y at any scale); its precise upscaling does not. Off by
+    default: the real models come from the original's SIFT, and with it on, the rice_tuscan box of the real
+    frames settled in its second minimum (19 mm off) on 9 of 20 RANSAC seeds instead of 0 (README).
+    """
     nfeatures: int = 0
     n_octave_layers: int = 3
     contrast_threshold: float = 0.04
     edge_threshold: float = 10.0
     sigma: float = 1.6
-    precise_upscale: bool = True
+    precise_upscale: bool = False
 
 
 @dataclass(frozen=True)

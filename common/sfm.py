@@ -56,10 +56,7 @@ class SfmOptions:
     plane_tolerance: float = 0.004
     quantile: float = 0.01
     seed: int = 0
-    # OpenCV's default upscaling, not the detector's precise one: with precise upscaling the second of two
-    # unrelated objects' six photos no longer registers (tests/test_sfm.py); the positions' constant
-    # quarter-pixel offset is absorbed by the photos' poses, and the detector finds these models as before.
-    extraction: ExtractionConfig = field(default_factory=lambda: ExtractionConfig(precise_upscale=False))
+    extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
 
 
 @dataclass

@@ -1,6 +1,7 @@
 """`moped detect` on the real MOPED frames: what a person sees, the published poses, the original's output."""
 import collections
 import json
+import os
 import subprocess
 import sys
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 from common.camera import load_camera
+from common.config import DetectorConfig
 from common.features import read_image
 from common.geometry import quaternion_to_matrix, rotation_angle_deg, rvec_to_matrix
 from common.models import load_database
@@ -37,7 +39,9 @@ ORIGINAL_ONLY = {("image_0004.jpg", "rice_tuscan", (0.13, 0.01, 0.58)),
 def detections():
     db, errors = load_database(MODELS)
     assert errors == []
-    detector = Detector(db, load_camera(CAMERA))
+    # MOPED_REAL_SEED=N runs every check below with RANSAC seed N (README, "Results on the real frames")
+    config = DetectorConfig(seed=int(os.environ.get("MOPED_REAL_SEED", "0")))
+    detector = Detector(db, load_camera(CAMERA), config)
     return {p.name: detector.detect(read_image(str(p))).objects for p in sorted(IMAGES.glob("*.jpg"))}
 
 

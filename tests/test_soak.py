@@ -11,7 +11,7 @@ from test_graph import assert_same, in_process
 
 
 def test_soak_core_completes_every_frame_with_identical_detections_per_repeated_image(tmp_path):
-    images, camera = soak_images(tmp_path, 0.75)  # at 0.5 one card of one frame is too small to pose (README)
+    images, camera = soak_images(tmp_path, 0.75)  # at 0.5 one frame's card13 (79 px) is mirror-ambiguous (README)
     models = ensure_demo().models
     result = soak(30, images, camera, models, window=4, warmup=10, sample_every=10, report_every=1000)
     assert result.exit_code == 0, "\n".join(result.stderr)

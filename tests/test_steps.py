@@ -50,8 +50,7 @@ def test_identity_rotation_shows_the_card_upright_facing_the_camera(cards):
     for seed in range(5):  # and no look-alike of another card on its features, whatever the RANSAC samples
         found = Detector(db, CAMERA, DetectorConfig(seed=seed)).detect(image).objects
         assert [o.model for o in found] == ["card0"], seed
-        # face-on is where a plane's tilt is least determined: 0.56 deg with simulated views (README)
-        assert rotation_angle_deg(rvec_to_matrix(found[0].rvec), np.eye(3)) < 1.0
+        assert rotation_angle_deg(rvec_to_matrix(found[0].rvec), np.eye(3)) < 0.5
 
 
 def test_mean_shift_separates_two_known_blobs():
