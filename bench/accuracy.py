@@ -25,7 +25,6 @@ visibility, kind and resolution.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,7 +42,7 @@ from common.synthetic import card_texture
 
 from .data import RESULTS, progress, pyplot
 from .metrics import MIN_VISIBLE, TOLERANCE_M, TOLERANCE_REL, pair_one_to_one, rotation_error_deg
-from .scenes import Card, Frame, Instance, Nuisance, Solid, camera_for, card_face, render
+from .scenes import Card, Frame, Nuisance, Solid, camera_for, card_face, render
 
 HELD_OUT_FROM = 1000
 RESOLUTIONS = ((1280, 720), (1600, 1200))
@@ -316,10 +315,9 @@ def _why_false(world: World, frame: Frame, det: Detection) -> str:
             f"{inst.visible:.0%} visible instance")
 
 
-def run_world(suite: str, seed: int, config: DetectorConfig = DetectorConfig(), scenes: int = SCENES_PER_WORLD,
-              builder=None) -> list[dict]:
-    """Generate one world, detect in each scene with the given configuration, score every frame.
-    ``builder`` (name -> Model) may replace the world's models, e.g. to compare model-building methods."""
+def run_world(suite: str, seed: int, config: DetectorConfig = DetectorConfig(),
+              scenes: int = SCENES_PER_WORLD) -> list[dict]:
+    """Generate one world, detect in each scene with the given configuration, score every frame."""
     world = SUITES[suite](seed, scenes)
     detectors: dict[tuple, Detector] = {}
     out = []
@@ -407,7 +405,7 @@ def _table(title: str, rows: list[tuple[str, dict]]) -> list[str]:
 
 def report(frames: list[dict], seeds: dict, elapsed_s: float) -> str:
     """The markdown report: targets, then every breakdown."""
-    lines = [f"# Accuracy on unseen objects and views (`moped bench accuracy`)", "",
+    lines = ["# Accuracy on unseen objects and views (`moped bench accuracy`)", "",
              f"Seeds: {', '.join(f'{s}: {v}' for s, v in seeds.items())} "
              f"({'held out' if all(is_held_out(x) for v in seeds.values() for x in v) else 'includes tuning seeds'}); "
              f"{len(frames)} scenes, {elapsed_s:.0f} s.", "",

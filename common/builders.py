@@ -7,6 +7,8 @@ features that look like it.
 """
 from __future__ import annotations
 
+from itertools import chain
+
 import cv2
 import numpy as np
 
@@ -81,8 +83,7 @@ def view_features(gray: np.ndarray, config: ExtractionConfig = ExtractionConfig(
     xy, desc = [head_on.xy], [head_on.descriptors]
     tree = cKDTree(head_on.xy)
     h, w = gray.shape[:2]
-    views = list(tilted_views(gray, tilts)) + list(scaled_views(gray, scales))
-    for view, valid, back in views:
+    for view, valid, back in chain(tilted_views(gray, tilts), scaled_views(gray, scales)):
         f = extract_features(view, config)
         if len(f) == 0:
             continue

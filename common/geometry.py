@@ -9,6 +9,12 @@ import cv2
 import numpy as np
 
 
+def point_keys(xy: np.ndarray) -> np.ndarray:
+    """One int64 key per image point (N, 2), equal exactly when the float32 positions are: SIFT gives one
+    keypoint a descriptor per orientation, all at one position, and they are one piece of evidence."""
+    return np.ascontiguousarray(xy, dtype=np.float32).reshape(-1, 2).view(np.int64).reshape(-1)
+
+
 def rvec_to_matrix(rvec: np.ndarray) -> np.ndarray:
     return cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3))[0]
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from .clustering import Cluster
 from .config import MergeConfig
-from .geometry import project_points, reprojection_errors_sq
+from .geometry import point_keys, project_points, reprojection_errors_sq
 from .matching import Matches
 from .pose import Hypothesis
 
@@ -111,7 +111,7 @@ def drop_shared(matches: Matches, hypotheses: list[Hypothesis], min_points: int)
     supported by the points of a stronger one is a look-alike of it, not a second object. Points, not
     features: SIFT gives one keypoint several descriptors (one per orientation), which are one piece of
     evidence."""
-    points = np.ascontiguousarray(matches.xy, dtype=np.float32).view(np.int64).reshape(-1)  # exact (x, y) keys
+    points = point_keys(matches.xy)
     claimed = np.zeros(0, np.int64)
     kept = []
     for h in sorted(hypotheses, key=lambda h: -h.score):

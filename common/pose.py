@@ -17,7 +17,7 @@ import numpy as np
 
 from .clustering import Cluster
 from .config import RansacConfig
-from .geometry import reprojection_errors_sq, rotation_angle_deg, rvec_to_matrix
+from .geometry import point_keys, reprojection_errors_sq, rotation_angle_deg, rvec_to_matrix
 
 
 @dataclass
@@ -81,9 +81,8 @@ def consensus_refine(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates:
 
 
 def distinct_points(xy: np.ndarray) -> int:
-    """How many distinct image positions ``xy`` holds: SIFT gives one keypoint a descriptor per orientation,
-    and each may match, but one keypoint is one piece of evidence."""
-    return len(np.unique(np.ascontiguousarray(xy, dtype=np.float32).view(np.int64)))
+    """How many distinct image positions ``xy`` holds (``geometry.point_keys``)."""
+    return len(np.unique(point_keys(xy)))
 
 
 def is_planar(xyz: np.ndarray, tolerance: float = 0.01) -> bool:
