@@ -223,11 +223,19 @@ def object_world(seed: int, scenes: int = SCENES_PER_WORLD) -> World:
     models = [build_solid(s, n) for s, n in zip(db_shapes, names)]
     world = World(ModelDatabase(models), {n: n[:3] for n in names},
                   {n: float(np.max(m.bbox[1] - m.bbox[0])) for n, m in zip(names, models)})
+    world.frames = solid_frames(seed, db_shapes, names, distractors, scenes)
+    return world
+
+
+def solid_frames(seed: int, db_shapes: list, names: list[str], distractors: list, scenes: int) -> list[Frame]:
+    """Cluttered scenes of 3-5 of the database's boxes and cans (``db_shapes``, named ``names``), two of the
+    ``distractors`` and six distractor cards behind, at both resolutions."""
+    frames = []
     for k in range(scenes):
         size = RESOLUTIONS[k % len(RESOLUTIONS)]
         camera = camera_for(size)
         srng = np.random.default_rng([seed, 53, k])
-        picks = [(db_shapes[i], names[i]) for i in srng.choice(len(db_shapes), int(srng.integers(3, 6)), replace=False)]
+        picks = [(db_shapes[i], names[i]) for i in srng.choice(len(db_shapes), int(srng.integers(min(3, len(db_shapes)), min(6, len(db_shapes) + 1))), replace=False)]
         picks += [(distractors[i], None) for i in srng.choice(len(distractors), 2, replace=False)]
         solids = []
         for shape, name in picks:
@@ -240,8 +248,8 @@ def object_world(seed: int, scenes: int = SCENES_PER_WORLD) -> World:
             clutter.append(Card(30_000_000 + seed * 100 + j, float(srng.uniform(0.08, 0.2)),
                                 _tilted(srng, 50.0, t), t, None))
         clutter.sort(key=lambda c: -c.tvec[2])
-        world.frames.append(render(clutter, camera, seed * 100 + 50 + k, _nuisance(srng), solids))
-    return world
+        frames.append(render(clutter, camera, seed * 100 + 50 + k, _nuisance(srng), solids))
+    return frames
 
 
 SUITES = {"cards": card_world, "objects": object_world}

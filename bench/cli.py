@@ -48,6 +48,9 @@ def cmd_bench(args) -> int:
     if args.benchmark == "accuracy":
         from .accuracy import cmd_accuracy
         return cmd_accuracy(args)
+    if args.benchmark == "sfm":
+        from .sfm import cmd_sfm
+        return cmd_sfm(args)
     names = list(BENCHMARKS) if args.benchmark == "all" else [args.benchmark]
     out = Path(args.out) if args.out else RESULTS / ("quick" if args.quick else "")
     path = run(names, QUICK if args.quick else FULL, out, args.json, args.quick)
@@ -58,12 +61,12 @@ def cmd_bench(args) -> int:
 
 def add_commands(subparsers) -> None:
     p = subparsers.add_parser("bench", help="the paper's benchmarks (Rotation, Zoom, movies, scalability; 'all'), "
-                                            "and accuracy on unseen objects and views ('accuracy')")
-    p.add_argument("benchmark", choices=[*BENCHMARKS, "all", "accuracy"])
+                                            "accuracy on unseen objects and views ('accuracy'), models from photos ('sfm')")
+    p.add_argument("benchmark", choices=[*BENCHMARKS, "all", "accuracy", "sfm"])
     p.add_argument("--suite", choices=["cards", "objects", "all"], default="all", help="accuracy: which scenes")
     p.add_argument("--seeds", default="held-out",
                    help="accuracy: 'held-out' (1000-1007), 'tuning' (0-7), or e.g. '1000-1015' or '3,5' "
-                        "(seeds from 1000 on are held out)")
+                        "(seeds from 1000 on are held out); sfm: 'held-out' (1000-1001), 'tuning' (0-1), or a list")
     p.add_argument("--scenes", type=int, default=4, help="accuracy: scenes per seed")
     p.add_argument("--jobs", type=int, default=1, help="accuracy: worlds run side by side in this many processes")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",

@@ -111,6 +111,8 @@ def render_cylinder(K: np.ndarray, size: tuple[int, int], placement: Placement) 
     can: Cylinder = placement.shape
     R, t = rvec_to_matrix(placement.rvec), np.asarray(placement.tvec, np.float64)
     x0, y0, x1, y1 = cylinder_window(K, R, t, can, size)
+    if x1 <= x0 or y1 <= y0:  # out of the frame
+        return np.zeros((size[1], size[0], 3), np.float32), np.zeros((size[1], size[0]), np.float32)
     v, u = np.mgrid[y0:y1, x0:x1].astype(np.float64)
     rays = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1], np.ones(u.size)], axis=1)
     points, code = ray_cylinder(-R.T @ t, rays @ R, can.radius, can.height)
@@ -237,3 +239,52 @@ def model_views(points: np.ndarray, bbox: np.ndarray, title: str, panel: int = 3
     cv2.putText(sheet, f"{title}: {len(points)} points, {size} m", (8, sheet.shape[0] - 10),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     return sheet
+
+
+@dataclass
+class Plane:
+    """A textured rectangle: ``origin`` its centre, ``u`` and ``v`` unit axes along the texture's columns
+    and rows, ``extent`` (along u, along v) metres (model frame of the scene)."""
+    texture: np.ndarray
+    origin: tuple
+    u: tuple
+    v: tuple
+    extent: tuple
+
+
+def render_plane(K: np.ndarray, size: tuple[int, int], R: np.ndarray, t: np.ndarray,
+                 plane: Plane) -> tuple[np.ndarray, np.ndarray]:
+    """The plane's colour layer and coverage, one ray per pixel (so a plane reaching behind the camera,
+    like a floor, is drawn right)."""
+    w, h = size
+    v_px, u_px = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([(u_px.ravel() - K[0, 2]) / K[0, 0], (v_px.ravel() - K[1, 2]) / K[1, 1], np.ones(u_px.size)], 1)
+    dirs = rays @ R  # model frame
+    eye = -R.T @ t
+    o, u, v = (np.asarray(a, np.float64) for a in (plane.origin, plane.u, plane.v))
+    n = np.cross(u, v)
+    denom = dirs @ n
+    s = ((o - eye) @ n) / np.where(np.abs(denom) < 1e-12, 1e-12, denom)
+    hit = eye + s[:, None] * dirs - o
+    a, b = hit @ u / plane.extent[0] + 0.5, hit @ v / plane.extent[1] + 0.5
+    inside = (s > 0) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
+    th, tw = plane.texture.shape[:2]
+    map_u = (a * tw - 0.5).reshape(h, w).astype(np.float32)
+    map_v = (b * th - 0.5).reshape(h, w).astype(np.float32)
+    colour = cv2.remap(plane.texture, map_u, map_v, cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    return colour, inside.reshape(h, w).astype(np.float32)
+
+
+def room_photo(K: np.ndarray, size: tuple[int, int], rvec: np.ndarray, tvec: np.ndarray, planes: list[Plane],
+               objects: list[tuple], seed: int = 0, noise: float = 2.0, gain: float = 1.0) -> np.ndarray:
+    """A photo taken from the camera pose (rvec, tvec: scene to camera) of ``planes`` (floor, walls: drawn
+    first, in order) and ``objects`` ((shape, rvec, tvec) in the scene frame), with brightness ``gain``."""
+    R, t = rvec_to_matrix(rvec), np.asarray(tvec, np.float64)
+    img = np.full((size[1], size[0], 3), 90.0, np.float32)
+    for plane in planes:
+        colour, alpha = render_plane(K, size, R, t, plane)
+        img = img * (1 - alpha[..., None]) + colour * alpha[..., None]
+    placements = [Placement(shape, cv2.Rodrigues(R @ rvec_to_matrix(r))[0].reshape(3), R @ np.asarray(p, float) + t)
+                  for shape, r, p in objects]
+    return render_objects(K, np.clip(img * gain, 0, 255).astype(np.uint8), placements, seed=seed, noise=noise)

@@ -1,21 +1,25 @@
 """Object models from photographs: multi-view structure from motion with COLMAP (pycolmap).
 
-OpenCV SIFT (the detector's own features) goes into a COLMAP database; COLMAP matches every pair of
-photos, verifies them geometrically and reconstructs incrementally with bundle adjustment. The focal
-length comes from the photos' EXIF data when they have it, otherwise from COLMAP's self-calibration
-(bundle adjustment refines it, starting at 1.2 x the larger image side); a calibrated camera (the
-detector's own camera_info) is used as it is, and is the most accurate.
+OpenCV SIFT (the detector's own features; with ``masks``, only those on the object) goes into a COLMAP
+database; COLMAP matches every pair of photos, verifies them geometrically and reconstructs incrementally
+with bundle adjustment. All photos share one camera, held fixed while mapping (an object a few hundred
+pixels wide barely constrains the focal length, and refining it while mapping lost photos, measured):
+a calibrated camera (the detector's own camera_info) as it is; else the focal length the photos' EXIF tags
+give (``exif_focal_px``); else a guess that a final bundle adjustment refines (self-calibration,
+``self_calibrate``: weak for small objects on plain backgrounds, see the README).
 
 From the reconstruction, ``build_sfm_model`` keeps the points seen in at least ``min_views`` photos,
-each with its track's medoid descriptor, drops the background (the dominant plane the object stands
-on, when every camera is on one side of it, and anything below or far from the rest), puts the points
-in the object's frame and makes them metric:
+each with up to ``descriptors_per_point`` of its views' descriptors (spanning how it looks from every
+side), drops the background and puts the points in the object's frame, metric:
 
-- y points down: along the table plane's normal, away from the cameras (without a plane: the photos'
-  mean image-down direction); z and x lie along the sides of the smallest rectangle around the points'
+- background: the floor and walls (``background_planes``: dominant planes with every camera and every
+  other point on one side; a face of the object has the rest of the object behind it), then the connected
+  group of points where the photos look (``object_mask``): other objects and stray points fall away.
+- y points down: along the floor's normal, away from the cameras (without a floor: the photos' mean
+  image-down direction); z and x lie along the sides of the smallest rectangle around the points'
   footprint, z the side pointing most nearly away from the first photo's camera, x = y cross z. So the
   identity rotation shows the object about as the first photo does, upright.
-- origin at the centre of the points' bounding box in those axes, the box reaching down to the plane.
+- origin at the centre of the points' bounding box in those axes, the box reaching down to the floor.
 - scale: ``scale_length`` is the true length of the longest bounding-box edge, or ArUco markers of known
   side printed beside the object (triangulated from every photo that sees them).
 """
@@ -47,13 +51,20 @@ class SfmOptions:
     """Model building parameters: track length and reprojection error kept, matching and plane fitting.
 
     ``plane_tolerance`` is relative to the median camera-to-object distance (0.004 at 0.5 m: 2 mm);
-    points within 3 tolerances of the plane are background. The bounding box spans each axis from its
+    points within 3 tolerances of the plane are background. ``object_gap`` (also relative to that
+    distance) joins the object's points into one group; the objects around it stand farther apart.
+    ``min_pair_inliers`` and ``min_pose_inliers`` are COLMAP's thresholds for starting a model and adding
+    a photo, lowered for photos with a few hundred features each. The bounding box spans each axis from its
     ``quantile`` to its ``1 - quantile`` point (stray points beyond it, e.g. at the silhouette, are dropped).
     """
     min_views: int = 3
     max_error: float = 1.0
     verification_trials: int = 500
     plane_tolerance: float = 0.004
+    object_gap: float = 0.06
+    min_pair_inliers: int = 40
+    min_pose_inliers: int = 15
+    descriptors_per_point: int = 4
     quantile: float = 0.01
     seed: int = 0
     extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
@@ -84,35 +95,109 @@ def colmap_camera(camera: Camera) -> tuple[str, str]:
     """A calibrated camera as COLMAP's model name and parameters (its pixel centres are at +0.5)."""
     params = [camera.fx, camera.fy, camera.cx + 0.5, camera.cy + 0.5]
     if not camera.is_distorted:
-        return "PINHOLE", ",".join(map(repr, params))
+        return "PINHOLE", ",".join(repr(float(v)) for v in params)
     dist = list(camera.dist) + [0.0] * (8 - len(camera.dist))
     if len(camera.dist) <= 4:
-        return "OPENCV", ",".join(map(repr, params + dist[:4]))
-    return "FULL_OPENCV", ",".join(map(repr, params + dist[:8]))
+        return "OPENCV", ",".join(repr(float(v)) for v in params + dist[:4])
+    return "FULL_OPENCV", ",".join(repr(float(v)) for v in params + dist[:8])
 
 
-def write_database(db_path: Path, photo_dir: Path, names: list[str], camera: Camera | None,
-                   config: ExtractionConfig, progress: Callable[[str], None]) -> dict[int, Features]:
-    """A COLMAP database of the photos with OpenCV SIFT; features by image id. The cameras are
-    ``camera`` (one for all photos) or else from EXIF, or guessed, one per image size and EXIF focal."""
+FOCAL_PLANE_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # EXIF FocalPlaneResolutionUnit: inch, cm, mm, um
+
+
+def exif_focal_px(path: Path) -> tuple[float, str] | None:
+    """The focal length in pixels that a photo's EXIF tags give, and which tags gave it, or None.
+
+    FocalLength (mm) with FocalPlaneXResolution (pixels per unit of the sensor, scaled to the photo's width
+    by PixelXDimension) is exact; FocalLengthIn35mmFilm (whole millimetres, what phones write) is converted
+    by the diagonal, as CIPA DC-008 defines it (43.27 mm), so it is good to about 2%."""
+    from PIL import Image, UnidentifiedImageError
+    try:
+        with Image.open(path) as image:
+            (w, h), tags = image.size, image.getexif().get_ifd(0x8769)
+    except (OSError, UnidentifiedImageError, SyntaxError):
+        return None
+    focal_mm, x_res, pixels_x = tags.get(0x920A), tags.get(0xA20E), tags.get(0xA002)
+    unit_mm = FOCAL_PLANE_UNIT_MM.get(int(tags.get(0xA210, 2)))
+    if focal_mm and x_res and unit_mm:
+        scale = w / float(pixels_x) if pixels_x else 1.0
+        return float(focal_mm) * float(x_res) / unit_mm * scale, "EXIF FocalLength and FocalPlaneXResolution"
+    focal_35 = tags.get(0xA405)
+    if focal_35:
+        return float(focal_35) * float(np.hypot(w, h)) / 43.27, "EXIF FocalLengthIn35mmFilm"
+    return None
+
+
+def photo_camera(photo_dir: Path, names: list[str], camera: Camera | None,
+                 progress: Callable[[str], None]) -> tuple[str, str, bool]:
+    """One camera for all the photos, as COLMAP's model name and parameters, and whether its focal length
+    is to be refined (self-calibration): ``camera`` when given; else the focal length that the photos'
+    EXIF tags agree on; else a guess (1.2 x the larger side, COLMAP's) that bundle adjustment refines."""
+    if camera is not None:
+        progress(f"camera: calibrated, fx {camera.fx:.1f} px (held fixed)")
+        return (*colmap_camera(camera), False)
+    h, w = to_gray(read_image(str(photo_dir / names[0]))).shape
+    found = [exif_focal_px(photo_dir / n) for n in names]
+    focals = [f for f, _ in filter(None, found)]
+    params = lambda f: ",".join(repr(float(v)) for v in (f, w / 2, h / 2))
+    if len(focals) == len(names) and max(focals) - min(focals) < 0.005 * max(focals):
+        focal = float(np.median(focals))
+        progress(f"camera: focal {focal:.1f} px from {found[0][1]} (held fixed)")
+        return "SIMPLE_PINHOLE", params(focal), False
+    if focals:
+        progress(f"camera: EXIF focal lengths on {len(focals)} of {len(names)} photos, "
+                 f"{min(focals):.0f}-{max(focals):.0f} px, not one camera: self-calibrating")
+    else:
+        progress("camera: no EXIF focal length: self-calibrating")
+    return "SIMPLE_PINHOLE", params(1.2 * max(w, h)), True
+
+
+def write_database(db_path: Path, photo_dir: Path, names: list[str], camera_model: str, camera_params: str,
+                   config: ExtractionConfig, masks: Path | None, progress: Callable[[str], None]) -> dict[int, Features]:
+    """A COLMAP database of the photos, all taken by one camera, with OpenCV SIFT; features by image id.
+    With ``masks``, only the features on a mask's non-zero pixels are kept (the mask of photo ``a.jpg``
+    is ``a.jpg.png`` or ``a.png`` there)."""
     import pycolmap
     pycolmap.Database.open(db_path).close()
     reader = pycolmap.ImageReaderOptions()
-    if camera is not None:
-        reader.camera_model, reader.camera_params = colmap_camera(camera)
-    mode = pycolmap.CameraMode.AUTO if camera is None else pycolmap.CameraMode.SINGLE
-    pycolmap.import_images(db_path, photo_dir, mode, image_names=names, options=reader)
+    reader.camera_model, reader.camera_params = camera_model, camera_params
+    pycolmap.import_images(db_path, photo_dir, pycolmap.CameraMode.SINGLE, image_names=names, options=reader)
     features = {}
     with pycolmap.Database.open(db_path) as db:
         images = db.read_all_images()
         for i, image in enumerate(images):
-            f = extract_features(to_gray(read_image(str(photo_dir / image.name))), config)
+            gray = to_gray(read_image(str(photo_dir / image.name)))
+            f = extract_features(gray, config)
+            if masks is not None:
+                mask = read_mask(masks, image.name)
+                if mask.shape != gray.shape:
+                    raise SfmError(f"{masks}: the mask of {image.name} is {mask.shape[1]}x{mask.shape[0]}, "
+                                   f"the photo {gray.shape[1]}x{gray.shape[0]}")
+                f = masked(f, mask)
             db.write_keypoints(image.image_id, (f.xy + 0.5).astype(np.float32))  # COLMAP: pixel centres at +0.5
             db.write_descriptors(image.image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT,
                                                                              f.descriptors))
             features[image.image_id] = f
             progress(f"features {i + 1}/{len(images)}: {image.name}, {len(f)} keypoints")
     return features
+
+
+def read_mask(masks: Path, name: str) -> np.ndarray:
+    """The mask of one photo (non-zero: the object), or SfmError naming what is missing."""
+    for candidate in (masks / f"{name}.png", masks / f"{Path(name).stem}.png"):
+        if candidate.is_file():
+            mask = cv2.imread(str(candidate), cv2.IMREAD_GRAYSCALE)
+            if mask is None:
+                raise SfmError(f"{candidate}: not an image")
+            return mask
+    raise SfmError(f"{masks}: no mask for {name} ({name}.png or {Path(name).stem}.png)")
+
+
+def masked(features: Features, mask: np.ndarray) -> Features:
+    """The features on the mask's non-zero pixels (the mask is the photo's size)."""
+    xy = np.clip(np.rint(features.xy).astype(int), 0, [mask.shape[1] - 1, mask.shape[0] - 1])
+    keep = mask[xy[:, 1], xy[:, 0]] > 0
+    return Features(features.xy[keep], features.descriptors[keep])
 
 
 def match_photos(db_path: Path, options: SfmOptions, progress: Callable[[str], None]) -> int:
@@ -131,50 +216,96 @@ def match_photos(db_path: Path, options: SfmOptions, progress: Callable[[str], N
     return pairs
 
 
-def reconstruct(db_path: Path, photo_dir: Path, out_dir: Path, calibrated: bool, options: SfmOptions,
+def reconstruct(db_path: Path, photo_dir: Path, out_dir: Path, refine_focal: bool, options: SfmOptions,
                 progress: Callable[[str], None]):
-    """COLMAP's incremental reconstruction (intrinsics held fixed when ``calibrated``); the one model,
-    or SfmError when the photos do not give one."""
+    """COLMAP's incremental reconstruction with the camera held fixed (an object a few hundred pixels
+    wide barely constrains the focal length: refining it while mapping loses photos, measured), then with
+    ``refine_focal`` a global bundle adjustment that refines it (self-calibration). The one model, or
+    SfmError when the photos do not give one."""
     import pycolmap
     with pycolmap.Database.open(db_path) as db:
         n = db.num_images()
     pipeline = pycolmap.IncrementalPipelineOptions()
     pipeline.random_seed = options.seed
     pipeline.min_model_size = 3
-    if calibrated:
-        pipeline.ba_refine_focal_length = pipeline.ba_refine_extra_params = False
-        pipeline.mapper.abs_pose_refine_focal_length = pipeline.mapper.abs_pose_refine_extra_params = False
+    # a small object in each photo gives a few hundred features, not COLMAP's usual thousands
+    pipeline.mapper.init_min_num_inliers = options.min_pair_inliers
+    pipeline.mapper.abs_pose_min_num_inliers = options.min_pose_inliers
+    pipeline.mapper.init_min_tri_angle = 8.0
+    pipeline.ba_refine_focal_length = pipeline.ba_refine_extra_params = False
+    pipeline.mapper.abs_pose_refine_focal_length = pipeline.mapper.abs_pose_refine_extra_params = False
     registered = [0]
 
-    def on_register(count: int):
-        registered[0] += count
-        progress(f"registered {registered[0]} photos")
+    def on_register(first: bool):
+        registered[0] = 2 if first else registered[0] + 1
+        progress(f"mapping: registered {registered[0]}/{n} photos")
 
     recs = pycolmap.incremental_mapping(db_path, photo_dir, out_dir, pipeline,
-                                        initial_image_pair_callback=lambda: on_register(2),
-                                        next_image_callback=lambda: on_register(1))
-    sizes = sorted((r.num_reg_images() for r in recs.values()), reverse=True)
-    if not sizes:
+                                        initial_image_pair_callback=lambda: on_register(True),
+                                        next_image_callback=lambda: on_register(False))
+    if not recs:
         raise SfmError(f"the {n} photos do not reconstruct: too few matches between them "
                        "(photograph a textured object, 10-20 degrees apart)")
-    if len(sizes) > 1 and sizes[1] >= max(3, n // 5):
-        raise SfmError(f"the photos form {len(sizes)} disconnected models ({', '.join(map(str, sizes))} photos): "
-                       "add photos between them")
-    if sizes[0] < max(3, n // 2):
-        raise SfmError(f"only {sizes[0]} of {n} photos reconstruct: too few matches between the others")
-    return max(recs.values(), key=lambda r: r.num_reg_images())
+    best = max(recs.values(), key=lambda r: r.num_reg_images())
+    names = {im.name for im in best.images.values() if im.has_pose}
+    others = [{im.name for im in r.images.values() if im.has_pose} - names for r in recs.values() if r is not best]
+    apart = [len(o) for o in others if len(o) >= max(3, n // 5)]
+    if apart:
+        raise SfmError(f"the photos form {1 + len(apart)} disconnected models ({len(names)}, "
+                       f"{', '.join(map(str, apart))} photos): add photos between them")
+    if len(names) < max(3, n // 2):
+        with pycolmap.Database.open(db_path) as db:
+            left = sorted(im.name for im in db.read_all_images() if im.name not in names)
+        raise SfmError(f"only {len(names)} of {n} photos reconstruct; left out: {', '.join(left)}")
+    return self_calibrate(best, progress) if refine_focal else best
 
 
-def medoid(rows: np.ndarray) -> int:
-    """Index of the row with the smallest summed distance to the others."""
+def self_calibrate(rec, progress: Callable[[str], None], start: tuple[float, float] = (0.85, 1.15),
+                   agree: float = 0.02):
+    """Refine the one camera's focal length by bundle adjustment, started from ``start`` x the mapped one;
+    keep the result only when both starts end within ``agree`` of each other. An object a few hundred
+    pixels wide seen from all round is nearly an affine view: its photos can leave the focal length
+    undetermined (measured: refined 120% off), and then the mapped guess is kept and said."""
+    import pycolmap
+    camera_id = next(iter(rec.cameras))
+    mapped = rec.cameras[camera_id].mean_focal_length()
+    tries = []
+    for factor in start:
+        trial = pycolmap.Reconstruction(rec)
+        camera = trial.cameras[camera_id]
+        camera.params = [p * factor if i in camera.focal_length_idxs() else p for i, p in enumerate(camera.params)]
+        trial.cameras[camera_id] = camera
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.refine_focal_length = True
+        pycolmap.bundle_adjustment(trial, ba)
+        tries.append((trial.compute_mean_reprojection_error(), trial.cameras[camera_id].mean_focal_length(), trial))
+    focals = [f for _, f, _ in tries]
+    if abs(focals[0] - focals[1]) > agree * np.mean(focals):
+        progress(f"camera: the photos do not determine the focal length (refined to {focals[0]:.0f} and "
+                 f"{focals[1]:.0f} px from two starts): kept the guess, {mapped:.0f} px; give --camera or "
+                 "photos with EXIF for a metric model")
+        return rec
+    best = min(tries, key=lambda x: x[0])
+    progress(f"camera: self-calibrated focal {best[1]:.1f} px")
+    return best[2]
+
+
+def spread_subset(rows: np.ndarray, count: int) -> list[int]:
+    """Up to ``count`` rows that span the set: its medoid (the row with the smallest summed distance to
+    the others), then each time the row farthest from those chosen (farthest-point sampling)."""
     x = rows.astype(np.float32)
     d = np.sqrt(np.maximum(((x[:, None, :] - x[None, :, :]) ** 2).sum(-1), 0))
-    return int(np.argmin(d.sum(1)))
+    chosen = [int(np.argmin(d.sum(1)))]
+    while len(chosen) < min(count, len(rows)):
+        chosen.append(int(np.argmax(d[chosen].min(0))))
+    return chosen
 
 
-def track_points(rec, features: dict[int, Features], min_views: int, max_error: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points (N, 3) seen in ``min_views`` photos or more within ``max_error`` px, and their tracks'
-    medoid SIFT descriptors (N, 128) uint8."""
+def track_points(rec, features: dict[int, Features], min_views: int, max_error: float,
+                 per_point: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Points (N, 3) seen in ``min_views`` photos or more within ``max_error`` px, and for each up to
+    ``per_point`` of its views' SIFT descriptors (uint8 rows), chosen to span how it looks from every side
+    (``spread_subset``)."""
     xyz, desc = [], []
     for point in rec.points3D.values():
         elements = point.track.elements
@@ -182,10 +313,8 @@ def track_points(rec, features: dict[int, Features], min_views: int, max_error: 
             continue
         rows = np.stack([features[e.image_id].descriptors[e.point2D_idx] for e in elements])
         xyz.append(point.xyz)
-        desc.append(rows[medoid(rows)])
-    if not xyz:
-        return np.zeros((0, 3)), np.zeros((0, 128), np.uint8)
-    return np.array(xyz), np.array(desc, np.uint8)
+        desc.append(rows[spread_subset(rows, per_point)])
+    return np.array(xyz).reshape(-1, 3), desc
 
 
 def camera_poses(rec) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -219,26 +348,70 @@ def fit_plane(xyz: np.ndarray, tolerance: float, seed: int,
     return n, float(-n @ centre), inliers
 
 
-def background_plane(xyz: np.ndarray, centres: np.ndarray, tolerance: float, seed: int):
-    """The plane the object stands on: the dominant plane (a fifth of the points or more) with every
-    camera on one side. Returns (n, d) with n pointing away from the cameras, or None."""
-    if len(xyz) < 20:
-        return None
-    n, d, inliers = fit_plane(xyz, tolerance, seed)
-    side = centres @ n + d
-    if inliers.mean() < 0.2 or not (np.all(side < 0) or np.all(side > 0)):
-        return None
-    return (n, d) if side[0] < 0 else (-n, -d)
+def background_planes(xyz: np.ndarray, centres: np.ndarray, tolerance: float, seed: int,
+                      tries: int = 6) -> list[tuple[np.ndarray, float]]:
+    """The floor and walls: dominant planes (5% of the points or more, found one after another) with every
+    camera on one side and the other points on the cameras' side too. A face of the object fails that test
+    (the rest of the object lies behind it, or cameras see it from both sides). Returns (n, d) per plane,
+    n pointing away from the cameras."""
+    planes = []
+    keep = np.ones(len(xyz), bool)    # not on or behind a background plane found so far
+    search = keep.copy()              # not yet part of any plane tried
+    for k in range(tries):
+        idx = np.flatnonzero(search)
+        if len(idx) < max(30, 0.05 * len(xyz)):
+            break
+        n, d, _ = fit_plane(xyz[idx], tolerance, seed + k)
+        inliers = np.abs(xyz @ n + d) < tolerance
+        if (inliers & search).sum() < 0.05 * len(xyz):
+            break
+        side = centres @ n + d
+        if side[0] > 0:
+            n, d, side = -n, -d, -side
+        behind = keep & ~inliers & (xyz @ n + d > 3 * tolerance)
+        if np.all(side < 0) and behind.sum() <= 0.03 * (keep & ~inliers).sum():
+            planes.append((n, d))
+            keep &= xyz @ n + d < -3 * tolerance
+        search &= keep & ~inliers
+    return planes
 
 
-def object_mask(xyz: np.ndarray, plane, tolerance: float) -> np.ndarray:
-    """The object's points: above the plane by 3 tolerances (when there is one), and not far from the
-    rest (within 3 x the median distance from the median point)."""
-    keep = np.ones(len(xyz), bool) if plane is None else (xyz @ plane[0] + plane[1]) < -3 * tolerance
-    if keep.sum() < 3:
+def viewed_centre(poses: dict) -> np.ndarray:
+    """The point nearest to every photo's optical axis (least squares): where the photos look."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for R, t in poses.values():
+        axis, eye = R[2], -R.T @ t
+        P = np.eye(3) - np.outer(axis, axis)
+        A += P
+        b += P @ eye
+    return np.linalg.solve(A, b)
+
+
+def object_mask(xyz: np.ndarray, planes: list, centre: np.ndarray, tolerance: float, gap: float) -> np.ndarray:
+    """The object's points: on the cameras' side of every background plane (by 3 tolerances), and of those
+    the connected group (points closer than ``gap`` join) nearest to where the photos look, ``centre``;
+    other objects around it and stray points form groups of their own."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+    keep = np.ones(len(xyz), bool)
+    for n, d in planes:
+        keep &= xyz @ n + d < -3 * tolerance
+    idx = np.flatnonzero(keep)
+    if len(idx) < 3:
         return keep
-    r = np.linalg.norm(xyz - np.median(xyz[keep], axis=0), axis=1)
-    return keep & (r < 3 * np.median(r[keep]))
+    pairs = cKDTree(xyz[idx]).query_pairs(gap, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(idx), len(idx)))
+    _, label = connected_components(graph, directed=False)
+    near = np.linalg.norm(xyz[idx] - centre, axis=1)
+    nearest = {}
+    for lab, r in zip(label, near):
+        nearest[lab] = min(nearest.get(lab, np.inf), r)
+    counts = np.bincount(label)
+    pick = min(nearest, key=lambda lab: (nearest[lab] - gap * np.log(counts[lab]), lab))
+    out = np.zeros(len(xyz), bool)
+    out[idx[label == pick]] = True
+    return out
 
 
 def footprint_angle(uv: np.ndarray, quantile: float) -> float:
@@ -328,7 +501,8 @@ def to_model_frame(poses: dict, xyz: np.ndarray, axes: np.ndarray, origin: np.nd
 
 
 def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None = None, marker: str | None = None,
-                    camera: Camera | None = None, options: SfmOptions = SfmOptions(),
+                    camera: Camera | None = None, masks: str | Path | None = None,
+                    options: SfmOptions = SfmOptions(),
                     progress: Callable[[str], None] = stderr_progress) -> SfmResult:
     """A model of the object in a folder of 20-60 photographs taken around it (see the module's notes);
     ``camera``: the calibrated camera that took them all (else EXIF or self-calibration)."""
@@ -339,6 +513,9 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
         raise SfmError(f"scale length must be positive, got {scale_length}")
     dictionary, marker_side = parse_marker_spec(marker) if marker else (None, None)
     photo_dir = Path(photo_dir)
+    masks = None if masks is None else Path(masks)
+    if masks is not None and not masks.is_dir():
+        raise SfmError(f"{masks}: not a folder of masks")
     names = list_photos(photo_dir)
     if len(names) < 3:
         raise SfmError(f"{photo_dir}: {len(names)} photos, need at least 3 (20-60 around the object are best)")
@@ -347,36 +524,44 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
     try:
         with tempfile.TemporaryDirectory(prefix="moped-sfm-") as work:
             db_path = Path(work) / "database.db"
-            features = write_database(db_path, photo_dir, names, camera, options.extraction, progress)
+            model, params, refine_focal = photo_camera(photo_dir, names, camera, progress)
+            features = write_database(db_path, photo_dir, names, model, params, options.extraction, masks, progress)
             match_photos(db_path, options, progress)
-            rec = reconstruct(db_path, photo_dir, Path(work), camera is not None, options, progress)
+            rec = reconstruct(db_path, photo_dir, Path(work), refine_focal, options, progress)
     finally:
         pycolmap.logging.minloglevel = level
     poses = camera_poses(rec)
     missing = sorted(set(names) - set(poses))
     if missing:
         progress(f"{len(missing)} photos not reconstructed: {', '.join(missing)}")
-    xyz, desc = track_points(rec, features, options.min_views, options.max_error)
+    xyz, desc = track_points(rec, features, options.min_views, options.max_error, options.descriptors_per_point)
     centres = np.array([-R.T @ t for R, t in poses.values()])
-    distance = float(np.median(np.linalg.norm(centres - np.median(xyz, 0), axis=1))) if len(xyz) else 1.0
+    looked_at = viewed_centre(poses)
+    distance = float(np.median(np.linalg.norm(centres - looked_at, axis=1)))
     tolerance = options.plane_tolerance * distance
-    plane = background_plane(xyz, centres, tolerance, options.seed)
-    keep = object_mask(xyz, plane, tolerance)
+    planes = background_planes(xyz, centres, tolerance, options.seed)
+    keep = object_mask(xyz, planes, looked_at, tolerance, options.object_gap * distance)
+    photo_down = np.mean([R[1] for R, _ in poses.values()], axis=0)
+    plane = max(planes, key=lambda p: float(p[0] @ photo_down), default=None)  # the floor, not a wall
+    if plane is not None and plane[0] @ photo_down < 0.5 * np.linalg.norm(photo_down):
+        plane = None
     if keep.sum() < 10:
         raise SfmError(f"only {int(keep.sum())} object points reconstruct (need 10): photograph a textured object")
-    xyz, desc = xyz[keep], desc[keep]
+    xyz, desc = xyz[keep], [d for d, k in zip(desc, keep) if k]
     first = poses[min(poses)]
-    down = plane[0] if plane is not None else np.mean([R[1] for R, _ in poses.values()], axis=0)
+    down = plane[0] if plane is not None else photo_down
     axes = object_axes(xyz, down, first[0][2], options.quantile)
     lo, hi = bounding_box(xyz, axes, plane, options.quantile)
     inside = np.all((xyz @ axes.T > lo - tolerance) & (xyz @ axes.T < hi + tolerance), axis=1)
-    xyz, desc = xyz[inside], desc[inside]
+    xyz, desc = xyz[inside], [d for d, k in zip(desc, inside) if k]
     origin = axes.T @ ((lo + hi) / 2)
     scale = (scale_length / float(np.max(hi - lo)) if scale_length is not None
              else marker_side / marker_side_length(rec, photo_dir, dictionary))
     points, moved = to_model_frame(poses, xyz, axes, origin, scale)
+    points, desc = np.repeat(points, [len(d) for d in desc], axis=0), np.concatenate(desc)
     half = scale * (hi - lo) / 2
     focal = float(np.mean([c.mean_focal_length() for c in rec.cameras.values()]))
-    progress(f"{len(points)} object points from {len(poses)} photos ({'plane removed' if plane else 'no plane'}), "
+    progress(f"cleaning: {len(xyz)} object points ({len(points)} descriptors) from {len(poses)} photos "
+             f"({'floor removed' if plane else 'no floor found'}, {len(planes)} background planes), "
              f"box {' x '.join(f'{2 * v:.3f}' for v in half)} m")
     return SfmResult(Model(name, points, desc, np.stack([-half, half])), moved, focal, scale)

@@ -55,10 +55,11 @@ def cmd_build_sfm(args) -> int:
     try:
         camera = load_camera(args.camera) if args.camera else (parse_intrinsics(args.intrinsics) if args.intrinsics
                                                                 else None)
-        result = build_sfm_model(args.photos, args.name, args.scale_length, args.marker, camera)
+        result = build_sfm_model(args.photos, args.name, args.scale_length, args.marker, camera, args.masks)
     except ValueError as exc:  # SfmError, CameraError, ImageError, or a COLMAP check on an unreadable photo
         fail(str(exc))
-    report(result.model, write_native_model(result.model, args.out), f"{len(result.poses)} photos, box")
+    report(result.model, write_native_model(result.model, args.out),
+           f"{len(result.poses)} photos, focal {result.focal:.1f} px, scale {result.scale:.5g} m per unit, box")
     return 0
 
 
@@ -120,6 +121,8 @@ def add_model_commands(model: argparse._SubParsersAction, build: argparse._SubPa
     cam.add_argument("--camera", help="ROS camera_info YAML of the camera that took the photos (else EXIF "
                                       "or self-calibration)")
     cam.add_argument("--intrinsics", help="fx,fy,cx,cy of that camera (no distortion)")
+    p.add_argument("--masks", metavar="MASKS_DIR", help="a mask per photo (PHOTO.png or STEM.png, non-zero on the "
+                                                        "object): features elsewhere are not used")
     p.set_defaults(func=cmd_build_sfm)
 
     p = model.add_parser("show", help="draw a model's points from four viewpoints into an image")

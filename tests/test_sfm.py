@@ -16,7 +16,8 @@ from common.geometry import rvec_to_matrix
 from common.models import ModelDatabase
 from common.pipeline import Detector
 from common.render import Box, Cylinder, Placement, orbit_poses, render_objects, table_texture, tabletop_photo
-from common.sfm import SfmError, build_sfm_model
+from common.features import Features
+from common.sfm import SfmError, background_planes, build_sfm_model, exif_focal_px, masked
 from common.synthetic import background, card_texture
 from launcher.cli import main
 from test_builders import pose_errors, scene_poses
@@ -27,15 +28,34 @@ RADIUS, HEIGHT = 0.033, 0.12
 MARKERS = ((0, (0.17, 0.17)), (1, (-0.17, 0.17)), (2, (-0.17, -0.17)), (3, (0.17, -0.17)))
 
 
-def photograph(directory, shape, distance: float, floor_y: float, marker_side: float) -> dict:
-    """30 photos around ``shape`` standing on a table with four ArUco markers; their true poses by name."""
+def write_jpeg_with_exif(path, image: np.ndarray, tags: dict) -> None:
+    """A JPEG carrying the given EXIF sub-IFD tags (Pillow writes them)."""
+    from PIL import Image
+    from PIL.ExifTags import IFD
+    exif = Image.Exif()
+    exif[0x010F], exif[0x0110] = "TestMake", "TestModel"
+    for tag, value in tags.items():
+        exif.get_ifd(IFD.Exif)[tag] = value
+    Image.fromarray(image[..., ::-1]).save(path, quality=95, exif=exif)
+
+
+# CAMERA's 800 px as a camera would write it: a 4 mm lens on a sensor of 2000 pixels per cm
+EXACT_EXIF = {0x920A: 4.0, 0xA20E: 2000.0, 0xA20F: 2000.0, 0xA210: 3}
+
+
+def photograph(directory, shape, distance: float, floor_y: float, marker_side: float, exif: dict | None = None) -> dict:
+    """30 photos around ``shape`` standing on a table with four ArUco markers (JPEGs with ``exif`` tags, or
+    PNGs); their true poses by name."""
     directory.mkdir()
     table = table_texture(99, 1000, 0.5, MARKERS, marker_side)
     poses = {}
     for i, (rvec, tvec) in enumerate(orbit_poses(30, distance, seed=1)):
-        name = f"photo_{i:02d}.png"
-        cv2.imwrite(str(directory / name), tabletop_photo(CAMERA.K, (640, 480), Placement(shape, rvec, tvec), table,
-                                                          0.5, floor_y, seed=i))
+        name = f"photo_{i:02d}.{'jpg' if exif else 'png'}"
+        image = tabletop_photo(CAMERA.K, (640, 480), Placement(shape, rvec, tvec), table, 0.5, floor_y, seed=i)
+        if exif:
+            write_jpeg_with_exif(directory / name, image, exif)
+        else:
+            cv2.imwrite(str(directory / name), image)
         poses[name] = (rvec_to_matrix(rvec), tvec)
     return poses
 
@@ -52,12 +72,12 @@ def model_to_truth(built: dict, truth: dict) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    """Both objects, their sfm builds (box: self-calibrated, --scale-length; can: known camera, markers)
+    """Both objects, their sfm builds (box: EXIF focal length, --scale-length; can: known camera, markers)
     with their frames tied to the truth, and their builds from their own images."""
     faces = {name: card_texture(10 + i, 480, 360) for i, name in enumerate(BOX_FACE_NAMES)}
     box, can = Box(faces, SIZE), Cylinder(card_texture(6, 480, 270), RADIUS, HEIGHT)
     root = tmp_path_factory.mktemp("sfm")
-    box_truth = photograph(root / "box", box, 0.45, SIZE[1] / 2, 0.04)
+    box_truth = photograph(root / "box", box, 0.45, SIZE[1] / 2, 0.04, exif=EXACT_EXIF)
     can_truth = photograph(root / "can", can, 0.40, HEIGHT / 2, 0.06)
     messages = []
     box_sfm = build_sfm_model(root / "box", "box", scale_length=max(SIZE), progress=messages.append)
@@ -72,7 +92,49 @@ def test_every_photo_reconstructs_with_progress_shown(built):
     for name in ("box", "can"):
         assert len(built[name][1].poses) == 30
     assert any(m.startswith("features 30/30") for m in built["messages"])
-    assert any(m.startswith("registered 30 photos") for m in built["messages"])
+    assert any(m.startswith("mapping: registered 30/30 photos") for m in built["messages"])
+
+
+def test_the_box_photos_exif_focal_length_is_used_and_held(built):
+    assert "camera: focal 800.0 px from EXIF FocalLength and FocalPlaneXResolution (held fixed)" in built["messages"]
+    assert built["box"][1].focal == pytest.approx(800.0, rel=1e-9)
+
+
+def test_exif_focal_length_agrees_with_colmaps_own_reader(tmp_path):
+    """A phone's rounded 35 mm equivalent, read by us and by COLMAP's image reader (an independent
+    implementation); the exact tags give the exact focal length."""
+    import pycolmap
+    image = card_texture(3, 640, 480)
+    write_jpeg_with_exif(tmp_path / "phone.jpg", image, {0x920A: 4.0, 0xA405: 43})
+    ours, source = exif_focal_px(tmp_path / "phone.jpg")
+    assert source == "EXIF FocalLengthIn35mmFilm"
+    assert ours == pytest.approx(pycolmap.Bitmap.read(str(tmp_path / "phone.jpg"), False).exif_focal_length(), rel=1e-6)
+    assert ours == pytest.approx(43 * 800 / 43.27, rel=1e-9)  # the 640x480 diagonal is 800 px
+    write_jpeg_with_exif(tmp_path / "exact.jpg", image, EXACT_EXIF)
+    assert exif_focal_px(tmp_path / "exact.jpg") == (pytest.approx(800.0), "EXIF FocalLength and FocalPlaneXResolution")
+    cv2.imwrite(str(tmp_path / "plain.png"), image)
+    assert exif_focal_px(tmp_path / "plain.png") is None
+
+
+def test_masks_keep_only_the_features_on_the_object():
+    features = Features(np.array([[10.2, 10.0], [50.0, 40.6], [99.4, 79.0]], np.float32), np.arange(384).reshape(3, 128))
+    mask = np.zeros((80, 100), np.uint8)
+    mask[30:60, 40:70] = 255
+    kept = masked(features, mask)
+    assert kept.xy.tolist() == [[50.0, 40.599998474121094]] and kept.descriptors[0, 0] == 128
+
+
+def test_a_box_top_is_not_taken_for_the_floor_but_the_floor_is():
+    """Points on a box's large top face, its sides and the floor, seen from cameras above (y down): the
+    floor is background (everything else on the cameras' side), the top face is not (the sides are below it)."""
+    rng = np.random.default_rng(0)
+    top = np.column_stack([rng.uniform(-0.1, 0.1, 400), np.full(400, -0.05), rng.uniform(-0.1, 0.1, 400)])
+    side = np.column_stack([np.full(150, 0.1), rng.uniform(-0.05, 0.05, 150), rng.uniform(-0.1, 0.1, 150)])
+    floor = np.column_stack([rng.uniform(-0.5, 0.5, 300), np.full(300, 0.05), rng.uniform(-0.5, 0.5, 300)])
+    cameras = np.column_stack([np.cos(np.arange(12)), np.full(12, -0.4), np.sin(np.arange(12))]) * 0.5
+    assert background_planes(np.vstack([top, side]), cameras, 0.002, seed=0) == []
+    planes = background_planes(np.vstack([top, side, floor]), cameras, 0.002, seed=0)
+    assert len(planes) == 1 and planes[0][0][1] > 0.999 and planes[0][1] == pytest.approx(-0.05, abs=1e-3)
 
 
 def test_sfm_frame_is_upright_and_metric(built):
@@ -86,6 +148,8 @@ def test_sfm_frame_is_upright_and_metric(built):
         assert np.all(ratio < 1.03) and np.all(ratio > (0.97 if name == "box" else 0.85)), (name, ratio)
         assert np.linalg.norm(b) < (0.003 if name == "box" else 0.01), (name, b)
         assert len(result.model.points) > 150
+        repeats = np.unique(result.model.points, axis=0, return_counts=True)[1]
+        assert repeats.max() > 1  # points keep several views' descriptors
 
 
 @pytest.mark.parametrize("name", ["box", "can"])
@@ -110,7 +174,8 @@ def test_photos_that_do_not_reconstruct_get_one_line_errors(tmp_path, capsys):
     unrelated.mkdir()
     for i in range(5):
         cv2.imwrite(str(unrelated / f"{i}.png"), card_texture(70 + i, 640, 480))
-    with pytest.raises(SfmError, match="do not reconstruct: too few matches"):
+    with pytest.raises(SfmError, match=r"(do not reconstruct: too few matches|only [0-2] of 5 photos reconstruct; "
+                                       r"left out: (\d\.png, ){2,}\d\.png$)"):
         build_sfm_model(unrelated, "x", scale_length=0.1, progress=lambda m: None)
     two = tmp_path / "two"
     two.mkdir()

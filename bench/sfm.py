@@ -1,0 +1,327 @@
+"""Models built from photographs, on objects nobody tuned on: ``moped bench sfm``.
+
+Every *world* is generated from one seed: two boxes and two cans with random sizes and artwork (``bench.accuracy``'s generators). Each is
+photographed like a user would with a phone: 36 photos at 1280x720 around it at two heights, the object
+100-300 px wide, standing on a floor in front of a wall. Per object, seeded: the photos carry the focal
+length in EXIF (JPEG, like a phone: FocalLength and the rounded FocalLengthIn35mmFilm) or nothing (PNG);
+the floor and wall are plain, or textured with other objects standing around (cluttered).
+
+Each object is built with ``build_sfm_model`` (``--scale-length``: its true longest extent) and measured:
+
+- scale error: the similarity transform from the photos' built camera centres to their true ones;
+- frame: the rigid transform from the model frame onto the true object frame (per photo, from its built
+  and true pose); the spread of the per-photo transforms says whether one rigid transform maps the model
+  onto the object (2 mm, 0.5 degrees), the mean is the *tie* used to score detections;
+- detection: the accuracy suite's cluttered object scenes of these objects (``bench.accuracy.solid_frames``),
+  detected with the sfm models and, on the same frames, with the box and cylinder builders' models of the
+  same objects; scored one to one at 1 cm and 3 degrees;
+- build time.
+
+Seeds below 1000 are for tuning, the rest held out (``bench.accuracy.HELD_OUT_FROM``).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from common.camera import Camera
+from common.geometry import matrix_to_rvec, rotation_angle_deg, rvec_to_matrix
+from common.models import ModelDatabase
+from common.pipeline import Detector
+from common.render import Box, Cylinder, Plane, orbit_poses, room_photo
+from common.synthetic import card_texture
+
+from .accuracy import (HELD_OUT_FROM, build_solid, is_held_out, parse_seeds, random_box,
+                       random_can, score_frame, solid_frames, tally, World)
+from .data import RESULTS, progress
+from .scenes import Instance
+
+PHOTOS = 36
+PHOTO_SIZE = (1280, 720)
+KINDS = ("box", "box", "can", "can")
+
+
+@dataclass
+class PhotoSet:
+    """One object's photos (``folder``) and their true poses (R, t: object frame to camera), by file name."""
+    name: str
+    kind: str
+    shape: Box | Cylinder
+    folder: Path
+    truth: dict
+    camera: Camera
+    exif: bool
+    cluttered: bool
+
+
+def plain_texture(rng, size: int = 64) -> np.ndarray:
+    """A featureless painted surface: one colour, a faint large-scale shading."""
+    colour = rng.uniform(60, 220, 3)
+    shade = cv2.resize(rng.uniform(0.93, 1.07, (3, 3)).astype(np.float32), (size, size), interpolation=cv2.INTER_CUBIC)
+    return np.clip(colour[None, None, :] * shade[..., None], 0, 255).astype(np.uint8)
+
+
+def half_height(shape) -> float:
+    return shape.size[1] / 2 if isinstance(shape, Box) else shape.height / 2
+
+
+def longest_extent(shape) -> float:
+    return float(max(shape.size)) if isinstance(shape, Box) else float(max(2 * shape.radius, shape.height))
+
+
+def room(rng, floor_y: float, cluttered: bool, seed: int) -> list[Plane]:
+    """A 6 m floor at y = ``floor_y`` and a 6 m wide wall 1.5-2.5 m behind the object (+z), plain or textured."""
+    wall_z, height = float(rng.uniform(1.5, 2.5)), 3.0
+    floor_tex = card_texture(seed, 1600, 1600) if cluttered else plain_texture(rng)
+    wall_tex = card_texture(seed + 1, 1600, 800) if cluttered else plain_texture(rng)
+    return [Plane(floor_tex, (0.0, floor_y, 0.0), (1.0, 0, 0), (0, 0, -1.0), (6.0, 6.0)),
+            Plane(wall_tex, (0.0, floor_y - height / 2, wall_z), (1.0, 0, 0), (0, 1.0, 0), (6.0, height))]
+
+
+def neighbours(rng, floor_y: float, seed: int) -> list[tuple]:
+    """Two or three other boxes and cans standing on the floor 0.25-0.5 m around the object."""
+    out = []
+    for j in range(int(rng.integers(2, 4))):
+        shape = random_box(rng, seed + 10 * j) if j % 2 == 0 else random_can(rng, seed + 10 * j)
+        a, r = rng.uniform(0, 2 * np.pi), rng.uniform(0.25, 0.5)
+        position = (r * np.sin(a), floor_y - half_height(shape), r * np.cos(a))
+        out.append((shape, np.array([0.0, rng.uniform(0, 2 * np.pi), 0.0]), position))
+    return out
+
+
+def write_photo(path: Path, image: np.ndarray, focal_mm: float | None, focal_35mm: int | None) -> None:
+    """PNG without metadata, or a JPEG with a phone's EXIF focal length tags (written with Pillow)."""
+    if focal_mm is None:
+        cv2.imwrite(str(path), image)
+        return
+    from PIL import Image
+    from PIL.ExifTags import IFD
+    exif = Image.Exif()
+    exif[0x010F], exif[0x0110] = "MopedBench", "Phone"  # Make, Model
+    ifd = exif.get_ifd(IFD.Exif)
+    ifd[0x920A] = focal_mm  # FocalLength
+    ifd[0xA405] = focal_35mm  # FocalLengthIn35mmFilm
+    Image.fromarray(image[..., ::-1]).save(path, quality=92, exif=exif)
+
+
+def photo_set(shape, kind: str, name: str, folder: Path, seed: int, exif: bool, cluttered: bool,
+              count: int = PHOTOS) -> PhotoSet:
+    """Photograph ``shape`` like a user: ``count`` photos around it at two heights (module notes)."""
+    rng = np.random.default_rng([seed, 71])
+    w, h = PHOTO_SIZE
+    f = w / 2 / np.tan(np.radians(rng.uniform(55, 70)) / 2)
+    camera = Camera(f, f, (w - 1) / 2, (h - 1) / 2, width=w, height=h)
+    distance = f * longest_extent(shape) / rng.uniform(150, 260)
+    floor_y = half_height(shape)
+    planes = room(rng, floor_y, cluttered, seed * 10 + 3)
+    objects = [(shape, np.zeros(3), (0.0, 0.0, 0.0))] + (neighbours(rng, floor_y, seed * 10 + 5) if cluttered else [])
+    folder.mkdir(parents=True, exist_ok=True)
+    sensor_mm = 6.4  # a phone's sensor width: only EXIF's focal length in mm depends on it
+    truth = {}
+    for i, (rvec, tvec) in enumerate(orbit_poses(count, distance, (20.0, 45.0), seed=seed)):
+        image = room_photo(camera.K, PHOTO_SIZE, rvec, tvec, planes, objects, seed=seed * 100 + i,
+                           gain=float(rng.uniform(0.85, 1.15)))
+        file = f"photo_{i:02d}.{'jpg' if exif else 'png'}"
+        write_photo(folder / file, image, f * sensor_mm / w if exif else None,
+                    int(round(f * 43.27 / np.hypot(w, h))) if exif else None)
+        truth[file] = (rvec_to_matrix(rvec), np.asarray(tvec, np.float64))
+    return PhotoSet(name, kind, shape, folder, truth, camera, exif, cluttered)
+
+
+def world_objects(seed: int) -> list[tuple[str, object]]:
+    rng = np.random.default_rng([seed, 73])
+    base = 40_000_000 + seed * 1000
+    return [(k, random_box(rng, base + 10 * i) if k == "box" else random_can(rng, base + 10 * i))
+            for i, k in enumerate(KINDS)]
+
+
+def surface_distance(shape, p: np.ndarray) -> np.ndarray:
+    """Signed distance (m) of points (N, 3) in the object's true frame to its surface (negative inside)."""
+    if isinstance(shape, Box):
+        q = np.abs(p) - np.asarray(shape.size) / 2
+    else:
+        q = np.column_stack([np.hypot(p[:, 0], p[:, 2]) - shape.radius, np.abs(p[:, 1]) - shape.height / 2])
+    return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0)
+
+
+def photo_rotations(built: dict, truth: dict) -> tuple[np.ndarray, float]:
+    """Per photo, the rotation from the model frame to the true frame (its true rotation's inverse times its
+    built one); their mean and the largest deviation from it (degrees). Unlike the photos' translations these
+    do not depend on the focal length the reconstruction found."""
+    As = [truth[n][0].T @ Rb for n, (Rb, _) in built.items()]
+    U, _, Vt = np.linalg.svd(sum(As))
+    A = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    return A, float(max(rotation_angle_deg(A, x) for x in As))
+
+
+def fit_to_surface(shape, points: np.ndarray, A: np.ndarray, b0: np.ndarray) -> dict:
+    """The similarity x_true = A' (s x) + b that best puts the model's points on the true surface (robust
+    least squares, from the rotation ``A`` and offset ``b0``): its scale, rotation, offset and the points'
+    distances to the surface after it."""
+    from scipy.optimize import least_squares
+
+    def transform(v):
+        return (points * np.exp(v[6])) @ (rvec_to_matrix(v[:3]) @ A).T + v[3:6]
+
+    fit = least_squares(lambda v: surface_distance(shape, transform(v)), np.r_[np.zeros(3), b0, 0.0],
+                        loss="soft_l1", f_scale=0.001)
+    d = np.abs(surface_distance(shape, transform(fit.x)))
+    return {"scale": float(np.exp(fit.x[6])), "A": rvec_to_matrix(fit.x[:3]) @ A, "b": fit.x[3:6],
+            "surface_mm_median": float(np.median(d) * 1000), "surface_mm_p90": float(np.percentile(d, 90) * 1000)}
+
+
+def build_world(seed: int, root: Path) -> tuple[list[PhotoSet], list[dict], list]:
+    """Photograph and build every object of the world; the photo sets, their measurements, the models."""
+    from common.sfm import SfmError, build_sfm_model
+    rng = np.random.default_rng([seed, 75])
+    sets, rows, models = [], [], []
+    for i, (kind, shape) in enumerate(world_objects(seed)):
+        name = f"sfm{seed:04d}_{i}_{kind}"
+        exif, cluttered = bool(rng.random() < 0.5), bool(rng.random() < 0.5)
+        ps = photo_set(shape, kind, name, root / name, seed * 10 + i, exif, cluttered)
+        progress(f"sfm seed {seed}: {name} ({'EXIF' if exif else 'no EXIF'}, {'cluttered' if cluttered else 'plain'}) "
+                 "photographed, building")
+        t0 = time.perf_counter()
+        row = {"seed": seed, "name": name, "kind": kind, "exif": exif, "cluttered": cluttered,
+               "true_extent_m": longest_extent(shape)}
+        try:
+            result = build_sfm_model(ps.folder, name, scale_length=longest_extent(shape), progress=lambda m: None)
+        except SfmError as exc:
+            row.update(error=str(exc), build_s=time.perf_counter() - t0)
+            rows.append(row)
+            sets.append(ps)
+            models.append(None)
+            progress(f"sfm seed {seed}: {name} failed: {exc}")
+            continue
+        A, spread_deg = photo_rotations(result.poses, ps.truth)
+        b0 = np.mean([ps.truth[n][0].T @ (t - ps.truth[n][1]) for n, (_, t) in result.poses.items()], axis=0)
+        fit = fit_to_surface(shape, result.model.points, A, b0)
+        row.update(build_s=time.perf_counter() - t0, photos=len(result.poses), points=len(result.model.points),
+                   scale_error=1.0 / fit["scale"] - 1.0, focal=result.focal, focal_error=result.focal / ps.camera.fx - 1.0,
+                   spread_deg=spread_deg, surface_mm_median=fit["surface_mm_median"],
+                   surface_mm_p90=fit["surface_mm_p90"], up_deg=float(np.degrees(np.arccos(min(1.0, abs(fit["A"][1, 1]))))),
+                   origin_mm=float(np.linalg.norm(fit["b"]) * 1000),
+                   tie={"A": fit["A"].tolist(), "b": fit["b"].tolist()})
+        progress(f"sfm seed {seed}: {name}: {row['build_s']:.0f} s, scale {row['scale_error']:+.2%}, "
+                 f"surface {row['surface_mm_p90']:.1f} mm (90%), rotation spread {row['spread_deg']:.2f} deg, "
+                 f"focal {row['focal_error']:+.2%}")
+        rows.append(row)
+        sets.append(ps)
+        models.append(result.model)
+    return sets, rows, models
+
+
+def tied(inst: Instance, tie: dict) -> Instance:
+    """The pose the sfm model should be found in where the object is at ``inst`` (through the tie)."""
+    R, A, b = rvec_to_matrix(inst.rvec), np.array(tie["A"]), np.array(tie["b"])
+    return Instance(inst.model, matrix_to_rvec(R @ A), R @ b + inst.tvec, inst.visible, inst.area)
+
+
+def detect_world(seed: int, sets: list[PhotoSet], rows: list[dict], models: list, scenes: int) -> dict:
+    """The world's cluttered scenes, detected with the sfm models and with the builders' models."""
+    ok = [i for i, m in enumerate(models) if m is not None]
+    shapes, names = [sets[i].shape for i in ok], [sets[i].name for i in ok]
+    rng = np.random.default_rng([seed, 77])
+    distractors = [random_box(rng, 41_000_000 + seed * 100), random_can(rng, 41_000_000 + seed * 100 + 50)]
+    frames = solid_frames(seed + 500_000, shapes, names, distractors, scenes)
+    kinds = {n: sets[i].kind for i, n in zip(ok, names)}
+    extent = {n: longest_extent(s) for n, s in zip(names, shapes)}
+    ties = {sets[i].name: rows[i]["tie"] for i in ok}
+    out = {}
+    for label, db in (("sfm", ModelDatabase([models[i] for i in ok])),
+                      ("builder", ModelDatabase([build_solid(s, n) for s, n in zip(shapes, names)]))):
+        world = World(db, kinds, extent)
+        detectors, scored = {}, []
+        for k, frame in enumerate(frames):
+            if label == "sfm":
+                frame = type(frame)(frame.image, frame.camera, [tied(t, ties[t.model]) for t in frame.truth])
+            key = (frame.camera.width, frame.camera.height)
+            detectors.setdefault(key, Detector(db, frame.camera))
+            scored.append(score_frame(world, frame, detectors[key].detect(frame.image).objects, seed, k))
+        out[label] = scored
+    return out
+
+
+def run_seed(seed: int, root: Path, scenes: int) -> dict:
+    sets, rows, models = build_world(seed, root / f"seed{seed}")
+    return {"builds": rows, "frames": detect_world(seed, sets, rows, models, scenes)}
+
+
+def _fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def report(results: dict, elapsed_s: float) -> str:
+    builds = [r for res in results.values() for r in res["builds"]]
+    frames = {label: [f for res in results.values() for f in res["frames"][label]] for label in ("sfm", "builder")}
+    done = [r for r in builds if "error" not in r]
+    seeds = sorted(results)
+    lines = ["# Models from photographs (`moped bench sfm`)", "",
+             f"Seeds {', '.join(map(str, seeds))} ({'held out' if all(map(is_held_out, seeds)) else 'includes tuning seeds'}); "
+             f"{len(builds)} objects, {PHOTOS} photos each at {PHOTO_SIZE[0]}x{PHOTO_SIZE[1]}; {elapsed_s:.0f} s.", "",
+             "## Targets", "", "| measure | target | result | met |", "|---|---|---|---|"]
+    scale = max((abs(r["scale_error"]) for r in done), default=None)
+    spread_mm = max((r["surface_mm_p90"] for r in done), default=None)
+    spread_deg = max((r["spread_deg"] for r in done), default=None)
+    build_s = max((r["build_s"] for r in builds), default=None)
+    t = tally(frames["sfm"])
+    rows = [("scale error (worst object)", "<= 1%", _fmt(scale, ".2%"), scale is not None and scale <= 0.01),
+            ("frame: one rigid transform puts the model on the object (worst: 90% of points within; photo rotations)",
+             "2 mm, 0.5 deg",
+             f"{_fmt(spread_mm, '.1f')} mm, {_fmt(spread_deg, '.2f')} deg",
+             spread_mm is not None and spread_mm <= 2 and spread_deg <= 0.5),
+            ("detection recall at 1 cm / 3 deg", ">= 0.9", f"{_fmt(t['recall'], '.2f')} ({t['found']}/{t['instances']})",
+             t["recall"] is not None and t["recall"] >= 0.9),
+            ("detection precision", ">= 0.97", f"{_fmt(t['precision'], '.3f')} ({t['detections'] - t['false']}/{t['detections']})",
+             t["precision"] is not None and t["precision"] >= 0.97),
+            ("objects that built", "all", f"{len(done)}/{len(builds)}", len(done) == len(builds)),
+            (f"build time, {PHOTOS} photos (worst)", "<= 180 s", f"{_fmt(build_s, '.0f')} s", build_s is not None and build_s <= 180)]
+    lines += [f"| {a} | {b} | {c} | {'yes' if d else 'no'} |" for a, b, c, d in rows]
+    b = tally(frames["builder"])
+    lines += ["", "## Detection, sfm models against the builders' models of the same objects (same frames)", "",
+              "| models | found / instances | recall | false / detections | precision | t err mm | r err deg |",
+              "|---|---|---|---|---|---|---|"]
+    for label, x in (("sfm", t), ("box / cylinder builders", b)):
+        lines.append(f"| {label} | {x['found']}/{x['instances']} | {_fmt(x['recall'], '.2f')} | {x['false']}/{x['detections']} "
+                     f"| {_fmt(x['precision'], '.3f')} | {_fmt(x['t_err_mm'], '.1f')} | {_fmt(x['r_err_deg'], '.1f')} |")
+    for kind in ("box", "can"):
+        x = tally(frames["sfm"], lambda r, k=kind: r["kind"] == k)
+        lines.append(f"| sfm, {kind}es only | {x['found']}/{x['instances']} | {_fmt(x['recall'], '.2f')} | "
+                     f"{x['false']}/{x['detections']} | {_fmt(x['precision'], '.3f')} | {_fmt(x['t_err_mm'], '.1f')} | "
+                     f"{_fmt(x['r_err_deg'], '.1f')} |")
+    lines += ["", "## Every object", "",
+              "| object | EXIF | background | photos | points | scale error | focal error | surface mm (90%) | rotation spread deg "
+              "| up deg | origin mm | build s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in builds:
+        if "error" in r:
+            lines.append(f"| {r['name']} | {'yes' if r['exif'] else 'no'} | {'cluttered' if r['cluttered'] else 'plain'} "
+                         f"| failed: {r['error']} | | | | | | | | {r['build_s']:.0f} |")
+            continue
+        lines.append(f"| {r['name']} | {'yes' if r['exif'] else 'no'} | {'cluttered' if r['cluttered'] else 'plain'} | "
+                     f"{r['photos']} | {r['points']} | {r['scale_error']:+.2%} | {r['focal_error']:+.2%} | "
+                     f"{r['surface_mm_p90']:.1f} | {r['spread_deg']:.2f} | {r['up_deg']:.2f} | {r['origin_mm']:.1f} | "
+                     f"{r['build_s']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def cmd_sfm(args) -> int:
+    import tempfile
+    seeds = parse_seeds(args.seeds) if args.seeds not in ("held-out", "tuning") else (
+        [HELD_OUT_FROM, HELD_OUT_FROM + 1] if args.seeds == "held-out" else [0, 1])
+    out = Path(args.out) if args.out else RESULTS / ("sfm" if all(map(is_held_out, seeds)) else "sfm-tuning")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="moped-bench-sfm-") as work:
+        for seed in seeds:
+            results[seed] = run_seed(seed, Path(work), args.scenes)
+    (out / "sfm.json").write_text(json.dumps(results, indent=1, default=float))
+    path = out / "sfm.md"
+    path.write_text(report(results, time.perf_counter() - t0))
+    print(path.read_text())
+    return 0
