@@ -219,7 +219,7 @@ def build_world(seed: int, root: Path) -> tuple[list[PhotoSet], list[dict], list
 def tied(inst: Instance, tie: dict) -> Instance:
     """The pose the sfm model should be found in where the object is at ``inst`` (through the tie)."""
     R, A, b = rvec_to_matrix(inst.rvec), np.array(tie["A"]), np.array(tie["b"])
-    return Instance(inst.model, matrix_to_rvec(R @ A), R @ b + inst.tvec, inst.visible, inst.area)
+    return Instance(inst.model, matrix_to_rvec(R @ A), R @ b + inst.tvec, inst.visible, inst.area_px)
 
 
 def detect_world(seed: int, sets: list[PhotoSet], rows: list[dict], models: list, scenes: int) -> dict:
