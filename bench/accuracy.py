@@ -235,7 +235,8 @@ def solid_frames(seed: int, db_shapes: list, names: list[str], distractors: list
         size = RESOLUTIONS[k % len(RESOLUTIONS)]
         camera = camera_for(size)
         srng = np.random.default_rng([seed, 53, k])
-        picks = [(db_shapes[i], names[i]) for i in srng.choice(len(db_shapes), int(srng.integers(min(3, len(db_shapes)), min(6, len(db_shapes) + 1))), replace=False)]
+        count = int(srng.integers(min(3, len(db_shapes)), min(6, len(db_shapes) + 1)))
+        picks = [(db_shapes[i], names[i]) for i in srng.choice(len(db_shapes), count, replace=False)]
         picks += [(distractors[i], None) for i in srng.choice(len(distractors), 2, replace=False)]
         solids = []
         for shape, name in picks:

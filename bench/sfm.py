@@ -289,9 +289,9 @@ def report(results: dict, elapsed_s: float) -> str:
     for label, x in (("sfm", t), ("box / cylinder builders", b)):
         lines.append(f"| {label} | {x['found']}/{x['instances']} | {_fmt(x['recall'], '.2f')} | {x['false']}/{x['detections']} "
                      f"| {_fmt(x['precision'], '.3f')} | {_fmt(x['t_err_mm'], '.1f')} | {_fmt(x['r_err_deg'], '.1f')} |")
-    for kind in ("box", "can"):
+    for kind, label in (("box", "boxes"), ("can", "cans")):
         x = tally(frames["sfm"], lambda r, k=kind: r["kind"] == k)
-        lines.append(f"| sfm, {kind}es only | {x['found']}/{x['instances']} | {_fmt(x['recall'], '.2f')} | "
+        lines.append(f"| sfm, {label} only | {x['found']}/{x['instances']} | {_fmt(x['recall'], '.2f')} | "
                      f"{x['false']}/{x['detections']} | {_fmt(x['precision'], '.3f')} | {_fmt(x['t_err_mm'], '.1f')} | "
                      f"{_fmt(x['r_err_deg'], '.1f')} |")
     lines += ["", "## Every object", "",
