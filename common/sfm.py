@@ -91,15 +91,20 @@ def list_photos(directory: str | Path) -> list[str]:
     return sorted(p.name for p in directory.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES)
 
 
+def colmap_params(values) -> str:
+    """Camera parameters as COLMAP's comma-separated text (plain floats: numpy's repr is not a number)."""
+    return ",".join(repr(float(v)) for v in values)
+
+
 def colmap_camera(camera: Camera) -> tuple[str, str]:
     """A calibrated camera as COLMAP's model name and parameters (its pixel centres are at +0.5)."""
     params = [camera.fx, camera.fy, camera.cx + 0.5, camera.cy + 0.5]
     if not camera.is_distorted:
-        return "PINHOLE", ",".join(repr(float(v)) for v in params)
+        return "PINHOLE", colmap_params(params)
     dist = list(camera.dist) + [0.0] * (8 - len(camera.dist))
     if len(camera.dist) <= 4:
-        return "OPENCV", ",".join(repr(float(v)) for v in params + dist[:4])
-    return "FULL_OPENCV", ",".join(repr(float(v)) for v in params + dist[:8])
+        return "OPENCV", colmap_params(params + dist[:4])
+    return "FULL_OPENCV", colmap_params(params + dist[:8])
 
 
 FOCAL_PLANE_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # EXIF FocalPlaneResolutionUnit: inch, cm, mm, um
@@ -139,17 +144,16 @@ def photo_camera(photo_dir: Path, names: list[str], camera: Camera | None,
     h, w = to_gray(read_image(str(photo_dir / names[0]))).shape
     found = [exif_focal_px(photo_dir / n) for n in names]
     focals = [f for f, _ in filter(None, found)]
-    params = lambda f: ",".join(repr(float(v)) for v in (f, w / 2, h / 2))
     if len(focals) == len(names) and max(focals) - min(focals) < 0.005 * max(focals):
         focal = float(np.median(focals))
         progress(f"camera: focal {focal:.1f} px from {found[0][1]} (held fixed)")
-        return "SIMPLE_PINHOLE", params(focal), False
+        return "SIMPLE_PINHOLE", colmap_params((focal, w / 2, h / 2)), False
     if focals:
         progress(f"camera: EXIF focal lengths on {len(focals)} of {len(names)} photos, "
                  f"{min(focals):.0f}-{max(focals):.0f} px, not one camera: self-calibrating")
     else:
         progress("camera: no EXIF focal length: self-calibrating")
-    return "SIMPLE_PINHOLE", params(1.2 * max(w, h)), True
+    return "SIMPLE_PINHOLE", colmap_params((1.2 * max(w, h), w / 2, h / 2)), True
 
 
 def write_database(db_path: Path, photo_dir: Path, names: list[str], camera_model: str, camera_params: str,
