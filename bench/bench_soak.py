@@ -39,7 +39,7 @@ from common.camera import Camera
 from common.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
 from common.topics import Topics
 from launcher.demo import ensure_demo
-from stages.node import session_config
+from stages.node import graph_info, session_config
 
 LAUNCHER = "launcher (router)"
 
@@ -175,6 +175,7 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
                 raise RuntimeError("graph did not start: " + " | ".join(err.lines[-5:]))
         topics = Topics()
         session = zenoh.open(session_config("client", connect=[err.endpoint]))
+        graph = graph_info(session)
         cond = threading.Condition()
         done: set[int] = set()
         firsts: dict[int, tuple] = {}
@@ -239,7 +240,7 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
             now = time.time()
             k = i % len(images)
             pubs[i % extractors].put(encode(Frame(i, str(images[k]), "png", data[k], [], "uint8",
-                                                  {"source": [now, now]})))
+                                                  {"source": [now, now]}), graph.run_id, graph.database_hash))
             result.sent += 1
             finished = len(done)
             if finished >= next_sample:
@@ -264,7 +265,7 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
         until = time.time() + 30
         while not end.matching_status.matching and time.time() < until:
             time.sleep(0.02)
-        end.put(encode(EndOfStream(frames, [])))
+        end.put(encode(EndOfStream(frames, []), graph.run_id, graph.database_hash))
         result.exit_code = proc.wait(120)
         reader.join(30)
         for sub in subs:

@@ -52,26 +52,37 @@ def mean_shift(points: np.ndarray, radius: float, merge_radius: float, max_itera
     homogeneous = np.hstack([pts, np.ones((len(pts), 1))])
     active = np.arange(len(modes))
     for _ in range(max_iterations):
-        m = modes[active]
-        sums = window(m).astype(np.float64) @ homogeneous  # per seed: sum of x, sum of y, count
-        new = sums[:, :2] / np.maximum(sums[:, 2:], 1.0)
-        step = new - m
+        new = np.empty((len(active), 2))
+        for rows in _blocks(len(active), len(pts)):  # seeds x points in bounded blocks: memory stays flat
+            sums = window(modes[active[rows]]).astype(np.float64) @ homogeneous  # sum of x, sum of y, count
+            new[rows] = sums[:, :2] / np.maximum(sums[:, 2:], 1.0)
+        step = new - modes[active]
         moved = np.einsum("ij,ij->i", step, step) > tol * tol
         modes[active] = new
         active = active[moved]
         if len(active) == 0:
             break
-    density = np.count_nonzero(window(modes), axis=1)
+    density = np.concatenate([np.count_nonzero(window(modes[rows]), axis=1)
+                              for rows in _blocks(len(modes), len(pts))])
     order = np.lexsort((np.arange(len(modes)), -density))
     ranked = modes[order]
-    near = np.sum((ranked[:, None, :] - ranked[None, :, :]) ** 2, axis=2) <= merge_radius ** 2
-    taken = np.zeros(len(order), bool)
-    centres = []
+    centres: list[int] = []
     for j in range(len(order)):  # densest first; a mode near an accepted centre is merged into it
-        if not taken[j]:
+        if not centres or np.min(np.sum((ranked[centres] - ranked[j]) ** 2, axis=1)) > merge_radius ** 2:
             centres.append(j)
-            taken |= near[j]
-    return np.argmin(_sq_dists(pts, ranked[centres]), axis=1)
+    labels = np.empty(len(pts), np.int64)
+    for rows in _blocks(len(pts), len(centres)):
+        labels[rows] = np.argmin(_sq_dists(pts[rows], ranked[centres]), axis=1)
+    return labels
+
+
+BLOCK_ELEMENTS = 1 << 22  # 4 M entries of a (rows, columns) matrix: 32 MB as float64
+
+
+def _blocks(rows: int, columns: int):
+    """Slices of ``rows`` such that each block of a (rows, columns) matrix holds about BLOCK_ELEMENTS."""
+    step = max(1, BLOCK_ELEMENTS // max(columns, 1))
+    return [slice(a, min(a + step, rows)) for a in range(0, rows, step)]
 
 
 def _window(pts: np.ndarray, radius: float):

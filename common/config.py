@@ -25,7 +25,11 @@ class ExtractionConfig:
     below where it is (measured: +0.25 px in x and y at any scale); its precise upscaling does not. Off by
     default: the real models come from the original's SIFT, and with it on, the rice_tuscan box of the real
     frames settled in its second minimum (19 mm off) on 9 of 20 RANSAC seeds instead of 0 (README).
+
+    ``max_pixels``: a larger image is refused before it is decoded (a small file can declare a huge image,
+    and SIFT on it takes gigabytes); the default leaves room for 4000x3000 frames and more.
     """
+    max_pixels: int = 40_000_000
     nfeatures: int = 0
     n_octave_layers: int = 3
     contrast_threshold: float = 0.04
@@ -96,6 +100,20 @@ class RansacConfig:
     confidence: float = 0.99
     min_evidence: float = 0.0
     max_ambiguity_deg: float = 10.0
+
+    def __post_init__(self):
+        # Bounds that no useful pass exceeds: values outside come from a typo or a forged Work message,
+        # and 1e9 iterations or a confidence of 1 - 1e-12 would hold a worker for hours.
+        for name, lo, hi in RANSAC_BOUNDS:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
+                raise ConfigError(f"ransac {name}={value!r} is outside [{lo:g}, {hi:g}]")
+
+
+MAX_RANSAC_ITERATIONS = 10_000
+RANSAC_BOUNDS = (("iterations", 1, MAX_RANSAC_ITERATIONS), ("lm_iterations", 0, 10_000), ("max_objects", 1, 100),
+                 ("min_inliers", 4, 1_000_000), ("max_error_sq", 1e-6, 1e6), ("confidence", 0.01, 0.999999),
+                 ("min_evidence", 0.0, 1e3), ("max_ambiguity_deg", 0.0, 180.0))
 
 
 @dataclass(frozen=True)
@@ -177,19 +195,36 @@ def _coerce(kind: type, value: Any, name: str) -> Any:
         if kind is bool and isinstance(value, str):
             return value.lower() in ("1", "true", "yes", "on")
         return kind(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: int(inf)
         raise ConfigError(f"configuration key '{name}' expects {kind.__name__}, got {value!r}") from None
 
 
 def read_yaml(path, error: type[Exception], label: str):
-    """A YAML file's document (safe loader), or ``error`` with one line: ``label``, then the fault."""
+    """A YAML file's document (safe loader, no aliases), or ``error`` with one line: ``label``, then the fault.
+
+    Aliases are refused, not bounded: nested ones grow exponentially with their count (72 aliases, eight
+    levels of nine, stand for 9^9 strings: the launcher went past 3 GB printing them), and no camera or
+    dataflow file needs them."""
     import yaml
+
+    class NoAliases(yaml.SafeLoader):
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.AliasEvent):
+                event = self.peek_event()
+                raise yaml.YAMLError(f"alias *{event.anchor} on line {event.start_mark.line + 1}: "
+                                     f"aliases are not allowed")
+            return super().compose_node(parent, index)
+
     try:
-        return yaml.safe_load(open(path).read())
+        loader = NoAliases(open(path).read())
     except OSError as exc:
         raise error(f"{label}: {exc.strerror or exc}") from None
+    try:
+        return loader.get_single_data()
     except yaml.YAMLError as exc:
         raise error(f"{label}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    finally:
+        loader.dispose()
 
 
 def parse_set_options(items: list[str]) -> dict[str, str]:

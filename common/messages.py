@@ -1,6 +1,9 @@
 """Every message of the dataflow, with its msgpack encoding (schema version ``SCHEMA_VERSION``).
 
-A message is a dataclass; on the wire it is a msgpack map ``{"schema": "moped/<Type>", "v": 1, ...fields}``.
+A message is a dataclass; on the wire it is a msgpack map ``{"schema": "moped/<Type>", "v": 1, "run": RUN,
+"db": HASH, ...fields}``: ``run`` is the graph's run id (a random token per launch) and ``db`` its model
+database's content hash, so that a stage drops what another graph (an orphaned process, a stale worker) or
+another database sent (``decode(..., run=, database=)``).
 numpy arrays travel as ``{"dtype", "shape", "data"}`` with raw little-endian bytes (descriptors as uint8,
 points as float32, poses as float64: decoding gives back bit-identical arrays); images as JPEG/PNG bytes or
 raw pixels with shape and dtype. No pickle: only maps, lists, numbers, strings and bytes are decoded, and
@@ -19,6 +22,7 @@ import msgpack
 import numpy as np
 
 SCHEMA_VERSION = 1
+MAX_MESSAGE_BYTES = 256 << 20  # zenoh carries more; nothing in the graph needs it (a 4000x3000 PNG is ~30 MB)
 _DTYPES = {"uint8", "int32", "int64", "float32", "float64"}
 
 
@@ -103,6 +107,7 @@ class Work:
     seed: int
     clusters: list  # of ClusterData
     stamps: dict = field(default_factory=dict)
+    deadline_s: float = 10.0  # the pass's deadline: the worker gives the work up after it (it is reassigned)
 
 
 @dataclass
@@ -147,11 +152,14 @@ class Detections:
 
 @dataclass
 class EndOfStream:
-    """The source is done: ``frames`` were produced, of which ``dropped`` (ids) never entered the graph."""
+    """The source is done: ``frames`` were produced, of which ``dropped`` (ids) never entered the graph.
+    ``token`` is the secret the launcher gave its source and sink, so that the sink knows the end is the
+    source's (empty from an external source)."""
     frames: int
     dropped: list = field(default_factory=list)
     frame_id: int = -1
     stamps: dict = field(default_factory=dict)
+    token: str = ""
 
 
 @dataclass
@@ -184,9 +192,21 @@ class SinkProgress:
     stamps: dict = field(default_factory=dict)
 
 
+@dataclass
+class GraphInfo:
+    """What the launcher serves on ``graph`` (a queryable) to processes that join from outside: the run id
+    and database hash every message must carry, and the database's model names."""
+    run_id: str
+    database_hash: str
+    models: list
+    frame_id: int = -1
+    stamps: dict = field(default_factory=dict)
+
+
 MESSAGE_TYPES = {cls.__name__: cls for cls in (Frame, FeaturesMsg, MatchesMsg, Plan, ClusterData, Work,
                                                HypothesisData, Hypotheses, DetectionData, Detections,
-                                               EndOfStream, FrameDropped, StageRestarted, SinkProgress)}
+                                               EndOfStream, FrameDropped, StageRestarted, SinkProgress,
+                                               GraphInfo)}
 _NESTED = {("Work", "clusters"): ClusterData, ("Hypotheses", "results"): HypothesisData,
            ("Detections", "objects"): DetectionData}
 
@@ -208,11 +228,33 @@ def _to_wire(value: Any) -> Any:
     return value
 
 
-def encode(message: Any) -> bytes:
-    """msgpack bytes of a message dataclass."""
+def encode(message: Any, run: str = "", database: str = "") -> bytes:
+    """msgpack bytes of a message dataclass, stamped with the graph's ``run`` id and ``database`` hash."""
     body = _to_wire(message)
     body["schema"] = f"moped/{type(message).__name__}"
     body["v"] = SCHEMA_VERSION
+    body["run"], body["db"] = run, database
+    return msgpack.packb(body, use_bin_type=True)
+
+
+# Messages that hold no model index: valid against any database.
+DATABASE_FREE = {"Frame", "FeaturesMsg", "EndOfStream", "FrameDropped", "StageRestarted", "SinkProgress"}
+
+
+def restamp(data: bytes, run: str, database: str) -> bytes:
+    """A recorded message's bytes re-stamped for another graph (a recording replayed into a new one): its
+    ``run`` id, and its ``database`` when the message holds no model index (DATABASE_FREE). Matches or
+    hypotheses keep the database they were made with, so a graph with another database refuses them.
+    Anything that is not a message map is returned as it is (the receiving stage names the fault)."""
+    try:
+        body = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=MAX_MESSAGE_BYTES)
+    except Exception:  # msgpack raises several types for garbage
+        return data
+    if not isinstance(body, dict) or not isinstance(body.get("schema"), str):
+        return data
+    body["run"] = run
+    if body["schema"][len("moped/"):] in DATABASE_FREE:
+        body["db"] = database
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -271,15 +313,21 @@ def _check_plain(value: Any, type_name: str, where: str) -> Any:
     return float(value) if type_name == "float" else value
 
 
-def decode(data: bytes, topic: str = "?", expect: type | None = None) -> Any:
-    """The message in ``data``; MessageError (one line, naming ``topic``) when it is not a valid one."""
+def decode(data: bytes, topic: str = "?", expect: type | None = None, run: str | None = None,
+           database: str | None = None) -> Any:
+    """The message in ``data``; MessageError (one line, naming ``topic``) when it is not a valid one, or
+    when ``run`` / ``database`` are given and the message names another run or database."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise MessageError(f"topic {topic}: a message of {len(data) / 2**20:.0f} MiB exceeds the "
+                           f"{MAX_MESSAGE_BYTES >> 20} MiB cap")
     try:
-        body = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=256 << 20)
+        body = msgpack.unpackb(data, raw=False, strict_map_key=True, max_bin_len=MAX_MESSAGE_BYTES)
     except Exception as exc:  # msgpack raises several types for garbage
         raise MessageError(f"topic {topic}: not msgpack ({type(exc).__name__})") from None
     if not isinstance(body, dict):
         raise MessageError(f"topic {topic}: not a message map")
     schema, version = body.pop("schema", None), body.pop("v", None)
+    sender_run, sender_db = body.pop("run", ""), body.pop("db", "")
     cls = MESSAGE_TYPES.get(schema[len("moped/"):]) if isinstance(schema, str) and schema.startswith("moped/") else None
     if cls is None:
         raise MessageError(f"topic {topic}: unknown schema {schema!r}")
@@ -287,6 +335,12 @@ def decode(data: bytes, topic: str = "?", expect: type | None = None) -> Any:
         raise MessageError(f"topic {topic}: {schema} schema version {version!r}, this build reads {SCHEMA_VERSION}")
     if expect is not None and cls is not expect:
         raise MessageError(f"topic {topic}: expected {expect.__name__}, got {cls.__name__}")
+    if run is not None and sender_run != run:
+        raise MessageError(f"topic {topic}: {cls.__name__} of another graph (run {str(sender_run)[:16]!r}, "
+                           f"this graph's is {run!r})")
+    if database is not None and sender_db != database:
+        raise MessageError(f"topic {topic}: {cls.__name__} made with another model database "
+                           f"({str(sender_db)[:16]!r}, this graph's is {database!r})")
     try:
         return _from_wire(cls, body, cls.__name__)
     except (ValueError, TypeError) as exc:

@@ -9,6 +9,10 @@ A folder of model files is a database. Two file formats are read:
 """
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -231,3 +235,39 @@ def load_database(source: str | Path | list) -> tuple[ModelDatabase, list[str]]:
             continue
         models[model.name] = model
     return ModelDatabase([models[n] for n in sorted(models)]), errors
+
+
+def database_hash(db: ModelDatabase) -> str:
+    """The content hash (32 hex digits of SHA-256) of a database: its models' names, points, descriptors
+    and boxes, in order. Every message of a graph names it, so that indices into one database are never
+    read against another."""
+    h = hashlib.sha256(f"moped-db-v{FORMAT_VERSION}".encode())
+    for m in db.models:
+        for part in (m.name.encode(), m.points.astype("<f4").tobytes(), m.descriptors.tobytes(),
+                     m.bbox.astype("<f4").tobytes()):
+            h.update(len(part).to_bytes(8, "little"))
+            h.update(part)
+    return h.hexdigest()[:32]
+
+
+def cache_dir() -> Path:
+    """The user's cache folder for moped-flow (``$XDG_CACHE_HOME/moped-flow``, else ``~/.cache/moped-flow``)."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "moped-flow"
+
+
+def snapshot_database(db: ModelDatabase, root: Path | None = None) -> Path:
+    """The database as native files in ``root/databases/HASH`` (written once, atomically; the cache by
+    default), so that every process of a run loads exactly what the launcher loaded, whatever happens to
+    the user's models folder while the graph runs."""
+    folder = (root or cache_dir()) / "databases" / database_hash(db)
+    if folder.is_dir():
+        return folder
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=folder.parent))
+    for model in db.models:
+        write_native_model(model, staging)
+    try:
+        staging.rename(folder)
+    except OSError:  # another launcher wrote the same snapshot first
+        shutil.rmtree(staging, ignore_errors=True)
+    return folder

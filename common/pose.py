@@ -9,6 +9,7 @@ pose: README, "Parameters".
 """
 from __future__ import annotations
 
+import time
 from concurrent.futures import Executor
 from dataclasses import dataclass
 
@@ -163,10 +164,17 @@ def is_mirror_ambiguous(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np
     return angle > config.max_ambiguity_deg and evidence < config.min_evidence
 
 
+class DeadlineExceeded(RuntimeError):
+    """The work went past its deadline (``stop_at``) and was given up."""
+
+
 def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig, seed: int = 0,
-                           pass_index: int = 0) -> list[Hypothesis]:
+                           pass_index: int = 0, stop_at: float = float("inf")) -> list[Hypothesis]:
     """Object instances in one cluster: up to ``max_objects`` poses, each with at least ``min_inliers``
-    correspondences under ``max_error_sq``; deterministic for a given (cluster, seed)."""
+    correspondences under ``max_error_sq``; deterministic for a given (cluster, seed).
+
+    DeadlineExceeded when ``time.monotonic()`` passes ``stop_at`` between two objects' searches (a worker's
+    deadline: by then its scheduler has given the cluster to another worker)."""
     xyz = cluster.xyz.astype(np.float64)
     xy = cluster.xy.astype(np.float64)
     remaining = np.arange(cluster.size)
@@ -174,6 +182,9 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
     for attempt in range(config.max_objects):
         if len(remaining) < max(config.min_inliers, 6):
             break
+        if time.monotonic() > stop_at:
+            raise DeadlineExceeded(f"cluster {cluster.id}: past the deadline after {attempt} of "
+                                   f"{config.max_objects} searches")
         order = np.random.default_rng(ransac_seed(seed, pass_index, cluster.id, attempt)).permutation(remaining)
         try:
             ok, rvec, tvec, inliers = cv2.solvePnPRansac(

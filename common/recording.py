@@ -11,9 +11,11 @@ to back and needs no summary).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -21,14 +23,15 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from mcap.exceptions import EndOfFile, InvalidMagic
+from mcap.exceptions import EndOfFile
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from . import foxglove
 from .camera import Camera
-from .messages import _DTYPES, _NESTED, MESSAGE_TYPES, Detections, Frame, Hypotheses, MessageError, Plan, decode
+from .messages import (_DTYPES, _NESTED, MESSAGE_TYPES, Detections, Frame, GraphInfo, Hypotheses, MessageError, Plan,
+                       decode, restamp)
 from .topics import Topics
 
 MSGPACK, RAW, JSON = "msgpack", "application/octet-stream", "json"
@@ -71,8 +74,9 @@ def message_schema(cls: type) -> dict:
     out = _fields_schema(cls)
     out["title"] = f"moped/{cls.__name__}"
     out["description"] = (cls.__doc__ or cls.__name__).strip().splitlines()[0]
-    out["properties"] = {"schema": {"const": out["title"]}, "v": {"type": "integer"}, **out["properties"]}
-    out["required"] = ["schema", "v", *out["required"]]
+    out["properties"] = {"schema": {"const": out["title"]}, "v": {"type": "integer"}, "run": {"type": "string"},
+                         "db": {"type": "string"}, **out["properties"]}
+    out["required"] = ["schema", "v", "run", "db", *out["required"]]
     return out
 
 
@@ -99,7 +103,11 @@ def _source_ns(message, log_ns: int) -> int:
 
 class Recorder:
     """Writes messages to an mcap file. ``models`` (name -> Model) and ``camera`` give the Foxglove boxes;
-    without them only the images and the object transforms are drawn."""
+    without them only the images and the object transforms are drawn.
+
+    The recorder finishes the chunks itself (``flush_if_due``: by size or age) and writes each out whole,
+    so that it knows which messages are in the file: ``saved`` of the ``added`` samples. When a write fails
+    (a full disk), only the chunk in progress is lost; the file reads back like a killed recorder's."""
 
     def __init__(self, path: str | Path, models: dict | None = None, camera: Camera | None = None,
                  metadata: dict | None = None, flush_s: float = 1.0, chunk_size: int = 1 << 20):
@@ -108,16 +116,21 @@ class Recorder:
             self._file = open(self.path, "wb")
         except OSError as exc:
             raise RecordingError(f"recording {self.path}: {exc.strerror or exc}") from None
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(library="moped-flow recorder")
-        if metadata:
-            self._writer.add_metadata("moped", {k: str(v) for k, v in metadata.items()})
-        self.models, self.camera, self.flush_s = models or {}, camera, flush_s
+        self._writer = Writer(self._file, chunk_size=sys.maxsize, compression=CompressionType.ZSTD)
+        self.models, self.camera, self.flush_s, self.chunk_size = models or {}, camera, flush_s, chunk_size
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple, int] = {}
         self._sequence: dict[int, int] = {}
-        self._last_flush = time.monotonic()
         self.counts: dict[str, int] = {}
+        self.added = self.saved = self._pending = 0  # samples given, samples in the file; bytes in the chunk
+        try:
+            self._writer.start(library="moped-flow recorder")
+            if metadata:
+                self._writer.add_metadata("moped", {k: str(v) for k, v in metadata.items()})
+            self._flush()  # now: a file that cannot be written (``/dev/full``) fails before the graph starts
+        except OSError as exc:
+            self.discard()
+            raise RecordingError(f"recording {self.path}: {exc.strerror or exc}") from None
 
     def _channel(self, topic: str, schema: str, encoding: str, schema_data: dict | None) -> int:
         key = (topic, schema, encoding)
@@ -137,6 +150,7 @@ class Recorder:
         seq = self._sequence[channel] = self._sequence.get(channel, 0) + 1
         self._writer.add_message(channel, log_time=log_ns, data=data, publish_time=pub_ns, sequence=seq)
         self.counts[topic] = self.counts.get(topic, 0) + 1
+        self._pending += len(data)
 
     def _json(self, topic: str, schema: str, body: dict, log_ns: int, stamp_ns: int) -> None:
         self._write(topic, schema, JSON, foxglove.SCHEMAS[schema],
@@ -144,6 +158,7 @@ class Recorder:
 
     def add(self, topic: str, payload: bytes, log_ns: int) -> None:
         """Record one zenoh sample, and its Foxglove views when it is a frame or detections."""
+        self.added += 1
         try:
             message = decode(payload, topic)
         except MessageError:
@@ -172,14 +187,24 @@ class Recorder:
                            foxglove.image_annotations(known, self.models, self.camera, stamp), log_ns, stamp)
 
     def flush_if_due(self) -> None:
-        """Finish the open chunk and write it out when ``flush_s`` has passed since the last time."""
-        if time.monotonic() - self._last_flush >= self.flush_s:
-            self._writer.flush()
-            self._last_flush = time.monotonic()
+        """Finish the open chunk and write it out once it holds ``chunk_size`` bytes or ``flush_s`` has passed
+        since the last time."""
+        if self._pending >= self.chunk_size or time.monotonic() - self._last_flush >= self.flush_s:
+            self._flush()
+
+    def _flush(self) -> None:
+        self._writer.flush()  # the chunk, then the file's buffer: what ``saved`` counts is in the file
+        self.saved, self._pending, self._last_flush = self.added, 0, time.monotonic()
 
     def close(self) -> None:
+        self._flush()
         self._writer.finish()
         self._file.close()
+
+    def discard(self) -> None:
+        """Close the file after a failed write, as it is: the chunks written stay readable."""
+        with contextlib.suppress(OSError):  # closing tries the failed write once more
+            self._file.close()
 
 
 class LiveRecording:
@@ -216,9 +241,15 @@ class LiveRecording:
                     self.recorder.add(*item)
                 self.recorder.flush_if_due()
             except OSError as exc:
-                self.error = f"recording {self.recorder.path}: {exc.strerror or exc}"
+                self._fail(exc.strerror or str(exc))
             except Exception as exc:  # whatever goes wrong, the graph must not wait on a dead writer
-                self.error = f"recording {self.recorder.path}: {type(exc).__name__}: {exc}"
+                self._fail(f"{type(exc).__name__}: {exc}")
+
+    def _fail(self, fault: str) -> None:
+        """Stop writing (the file as it is); ``error`` says why, and how many messages the file keeps."""
+        self.recorder.discard()
+        self.error = (f"recording {self.recorder.path}: {fault}; the file keeps the first {self.recorder.saved} "
+                      f"messages")
 
     def close(self, settle_s: float = 0.0) -> None:
         """Stop once nothing has arrived for ``settle_s`` (at most 10 x that), write what is queued, finish the
@@ -234,7 +265,7 @@ class LiveRecording:
             try:
                 self.recorder.close()
             except OSError as exc:
-                self.error = f"recording {self.recorder.path}: {exc.strerror or exc}"
+                self._fail(exc.strerror or str(exc))
         if self.error is not None:
             raise RecordingError(self.error)
 
@@ -280,6 +311,9 @@ class RecordingReader:
         except OSError as exc:
             raise RecordingError(f"recording {self.path}: {exc.strerror or exc}") from None
         with f:
+            if f.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:  # an empty file too: it is no recording cut short
+                raise RecordingError(f"recording {self.path}: not an mcap file (bad magic)")
+            f.seek(0)
             schemas: dict[int, Schema] = {}
             channels: dict[int, Channel] = {}
             records = StreamReader(_ExactReads(f), emit_chunks=True, validate_crcs=True).records
@@ -291,8 +325,6 @@ class RecordingReader:
                 except EndOfFile:
                     self.truncated = True
                     return
-                except InvalidMagic:
-                    raise RecordingError(f"recording {self.path}: not an mcap file") from None
                 except Exception as exc:  # mcap raises several types for a damaged file
                     raise RecordingError(f"recording {self.path}: corrupt after {self.chunks} chunks "
                                          f"({type(exc).__name__})") from None
@@ -382,7 +414,8 @@ class _Completions:
 
 def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: float = 1.0, fast: bool = False,
            loop: bool = False, start_s: float = 0.0, prefix: str = "moped/", window: int = 4,
-           stall_s: float = 60.0, match_s: float = 10.0, linger_s: float = 5.0, running=lambda: True) -> int:
+           stall_s: float = 60.0, match_s: float = 10.0, linger_s: float = 5.0, running=lambda: True,
+           graph: GraphInfo | None = None) -> int:
     """Publish a recording's dataflow messages (not its Foxglove views) on their topics, from ``start_s``
     seconds in: at their recorded pace divided by ``rate``, or with ``fast`` as soon as fewer than ``window``
     frames are unfinished in the graph. Publishers block rather than drop; a topic's first message waits up
@@ -390,7 +423,9 @@ def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: fl
 
     At the end it waits for the graph to finish the frames it sent (``--fast``: RecordingError after
     ``stall_s`` without progress; otherwise up to ``linger_s`` without progress), and lingers a moment:
-    a zenoh session closed right after a put can lose that put on its way to some subscribers."""
+    a zenoh session closed right after a put can lose that put on its way to some subscribers.
+    Into a running ``graph``, every message is re-stamped with its run id and database (else the graph's
+    stages drop them as another run's)."""
     wanted = topic_filter(list(patterns))
     completions = _Completions(session, prefix)
     publishers: dict[str, zenoh.Publisher] = {}
@@ -423,7 +458,8 @@ def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: fl
                     deadline = time.monotonic() + match_s
                     while not publishers[rec.topic].matching_status.matching and time.monotonic() < deadline:
                         time.sleep(0.02)
-                publishers[rec.topic].put(rec.data)
+                publishers[rec.topic].put(rec.data if graph is None or rec.encoding != MSGPACK
+                                          else restamp(rec.data, graph.run_id, graph.database_hash))
                 published += 1
             completions.wait(sent, 1, stall_s if fast else linger_s, running, strict=fast)
             with completions.cond:

@@ -13,7 +13,11 @@
 | ``control/dropped`` | FrameDropped (frame id, stage, reason) | any stage -> source, sink |
 | ``control/restarted`` | StageRestarted (node, exit reason) | launcher -> source |
 | ``control/printed`` | SinkProgress (next frame to print) | sink -> launcher |
-| ``alive/<node>``, ``alive/worker/<pass>/<id>`` | liveliness tokens | every process |
+| ``graph`` | GraphInfo (run id, database hash, deadlines), a queryable | launcher -> processes joining |
+| ``alive/<run>/<node>``, ``alive/<run>/worker/<pass>/<id>`` | liveliness tokens | every process |
+
+Liveliness tokens carry the graph's run id in their key, so that a process of another graph (an orphan of a
+killed launcher, a worker attached to an earlier graph on the same endpoint) is never counted as live.
 """
 from __future__ import annotations
 
@@ -25,9 +29,10 @@ PASSES = ("coarse", "fine")
 @dataclass(frozen=True)
 class Topics:
     prefix: str = "moped/"
+    run: str = ""
 
     def _k(self, *parts: object) -> str:
-        return self.prefix.rstrip("/") + "/" + "/".join(str(p) for p in parts)
+        return self.prefix.rstrip("/") + "/" + "/".join(str(p) for p in parts if p != "")
 
     def frames(self, replica: int) -> str:
         return self._k("frames", replica)
@@ -68,18 +73,22 @@ class Topics:
     def printed(self) -> str:
         return self._k("control", "printed")
 
+    @property
+    def graph(self) -> str:
+        return self._k("graph")
+
     def alive(self, node: str) -> str:
-        return self._k("alive", node)
+        return self._k("alive", self.run, node)
 
     def worker_alive(self, pass_name: str, worker: str) -> str:
-        return self._k("alive", "worker", pass_name, worker)
+        return self._k("alive", self.run, "worker", pass_name, worker)
 
     def workers_alive(self, pass_name: str) -> str:
-        return self._k("alive", "worker", pass_name, "*")
+        return self._k("alive", self.run, "worker", pass_name, "*")
 
     @property
     def everything(self) -> str:
         return self._k("**")
 
     def all_alive(self) -> str:
-        return self._k("alive", "**")
+        return self._k("alive", self.run, "**")

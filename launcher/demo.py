@@ -5,7 +5,6 @@ past the cards, written once to a cache folder (``$XDG_CACHE_HOME/moped-flow/dem
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,7 +13,7 @@ import numpy as np
 
 from common.builders import build_planar_model
 from common.camera import Camera
-from common.models import write_native_model
+from common.models import cache_dir, write_native_model
 from common.synthetic import CardPlacement, card_texture, render_scene
 
 VERSION = "demo-v2"  # v2: models with simulated oblique views
@@ -35,8 +34,7 @@ class Demo:
 
 
 def demo_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "moped-flow" / VERSION
+    return cache_dir() / VERSION
 
 
 def ensure_demo(root: Path | None = None) -> Demo:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -29,11 +30,12 @@ import zenoh
 
 from common.camera import Camera
 from common.config import ConfigError, DetectorConfig, parse_set_options
-from common.messages import (Detections, EndOfStream, FrameDropped, MessageError, SinkProgress, StageRestarted,
-                             decode, encode)
+from common.messages import (Detections, EndOfStream, FrameDropped, GraphInfo, MessageError, SinkProgress,
+                             StageRestarted, decode, encode)
+from common.models import ModelDatabase, database_hash, snapshot_database
 from common.topics import Topics
 from launcher.dataflow import Dataflow, DataflowError, load_dataflow
-from stages.node import NodeSpec, session_config
+from stages.node import ConnectError, HeldResults, NodeSpec, session_config
 from stages.source import EXTERNAL
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,18 +64,25 @@ def free_endpoint(endpoint: str) -> str:
 class Graph:
     """The processes of one dataflow run, started from a validated Dataflow."""
 
-    def __init__(self, flow: Dataflow, models: str, camera: Camera, config: dict, source: str,
+    def __init__(self, flow: Dataflow, db: ModelDatabase, camera: Camera, config: dict, source: str,
                  as_json: bool = False, frames: int = 0, cv_threads: int = 1, record: str | None = None,
                  live_fps: float = 0.0):
-        self.flow, self.models, self.camera, self.config = flow, models, camera, config
+        # One run id per launch, one database per run: every stage loads the launcher's snapshot of it and
+        # every message names both, so neither a process of another graph nor a changed models folder can
+        # slip into this run's results.
+        self.run_id, self.database = secrets.token_hex(8), database_hash(db)
+        # The source's end of stream carries a secret only the source and sink know (none from outside).
+        self.end_token = "" if source == EXTERNAL else secrets.token_hex(8)
+        self.model_names, self.models = db.names, str(snapshot_database(db))
+        self.flow, self.camera, self.config = flow, camera, config
         self.source, self.as_json, self.frames, self.cv_threads = source, as_json, frames, cv_threads
         self.record, self.recording, self.live_fps = record, None, live_fps
         self.endpoint = free_endpoint(flow.listen)
-        self.topics = Topics(flow.prefix)
+        self.topics = Topics(flow.prefix, self.run_id)
         self.processes: dict[str, subprocess.Popen] = {}
         self.specs: dict[str, NodeSpec] = {}
         self.session = None
-        self.progress = FrameProgress(self.topics)
+        self.progress = FrameProgress(self.topics, self.database)
         self._alive: set[str] = set()
         self._lock = threading.Lock()
 
@@ -83,7 +92,7 @@ class Graph:
         return NodeSpec(node_id, stage, self.endpoint, self.flow.prefix, replica, replicas, queue_size, policy,
                         self.config, self.models, self.camera.to_dict(),
                         {"cv_threads": self.cv_threads, "deadlines": deadlines, **options},
-                        self.flow.credentials or "")
+                        self.flow.credentials or "", self.run_id, self.database)
 
     def spawn(self, spec: NodeSpec) -> subprocess.Popen:
         cmd = [sys.executable, "-m", STAGE_MODULES[spec.stage], "--spec", json.dumps(dataclasses.asdict(spec))]
@@ -96,7 +105,7 @@ class Graph:
             return node in self._alive
 
     def _on_token(self, sample) -> None:
-        node = str(sample.key_expr)[len(self.topics.alive("")):]
+        node = str(sample.key_expr)[len(self.topics.alive("")) + 1:]
         with self._lock:
             (self._alive.add if sample.kind == zenoh.SampleKind.PUT else self._alive.discard)(node)
 
@@ -124,9 +133,12 @@ class Graph:
                                f"(another graph running? use --listen tcp/127.0.0.1:0)") from None
         self._tokens = self.session.liveliness().declare_subscriber(self.topics.all_alive(), self._on_token,
                                                                     history=True)
+        info = encode(GraphInfo(self.run_id, self.database, self.model_names), self.run_id, self.database)
+        self._info = self.session.declare_queryable(self.topics.graph, lambda query: query.reply(query.key_expr, info))
         self.progress.follow(self.session)
         login = f" --credentials {self.flow.credentials}" if self.flow.credentials else ""
-        log(f"graph listening on {self.endpoint} (attach workers with: moped worker --connect {self.endpoint}{login})")
+        log(f"graph listening on {self.endpoint} (run {self.run_id}, database {self.database[:12]}; "
+            f"attach workers with: moped worker --connect {self.endpoint}{login})")
         if self.record:
             from launcher.recording import models_by_name, start_recording
             self.recording = start_recording(self.session, self.record, self.flow.prefix, [],
@@ -137,7 +149,7 @@ class Graph:
                 continue
             for r in range(node.replicas):
                 node_id = node.id if node.replicas == 1 else f"{node.id}.{r}"
-                options = {"json": self.as_json} if node.stage == "sink" else {}
+                options = {"json": self.as_json, "end_token": self.end_token} if node.stage == "sink" else {}
                 proc = self.spawn(self.spec(node_id, node.stage, r, node.queue_size, node.queue_policy, **options))
                 expected.append(node_id)
                 sink = proc if node.stage == "sink" else sink
@@ -147,6 +159,7 @@ class Graph:
             return sink
         src = self.flow.node("source")
         self.spawn(self.spec(src.id, "source", 0, src.queue_size, src.queue_policy, source=self.source,
+                             end_token=self.end_token,
                              frames=self.frames, live_fps=self.live_fps,
                              frame_timeout_s=self.flow.timeout_s("source")))
         return sink
@@ -164,20 +177,19 @@ class Graph:
                 log(f"stage {name} did not stop in {grace:.0f} s: killed")
                 proc.kill()
                 proc.wait()
-        if self.recording is not None:
-            from common.recording import RecordingError
-            try:
-                self.recording.close(settle_s=0.2)
-                log(f"recorded {self.recording.received} messages to {self.record}")
-            except RecordingError as exc:
-                log(f"error: {exc}")
-            self.recording = None
-        if self.session is not None:
-            self.session.close()
-            self.session = None
+        recording, self.recording = self.recording, None
+        try:
+            if recording is not None:
+                recording.close(settle_s=0.2)  # RecordingError when writing failed: the run fails with it
+                log(f"recorded {recording.received} messages to {self.record}")
+        finally:
+            if self.session is not None:
+                self.session.close()
+                self.session = None
 
     def run(self) -> int:
-        """Start, wait for the sink to print every frame (or a stop signal), stop. Exit code 0."""
+        """Start, wait for the sink to print every frame (or a stop signal), stop. Exit code 0; a recording
+        that fails stops the run, which raises its RecordingError."""
         stop = threading.Event()
         previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
@@ -185,24 +197,28 @@ class Graph:
             supervisor = Supervisor(self)
             while not stop.is_set() and not supervisor.finished():
                 supervisor.step()
+                if self.recording is not None and self.recording.error:
+                    break  # a run that can no longer be recorded stops; stop() raises the error
                 stop.wait(0.1)
             return 0
         finally:
-            self.stop()
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+            try:
+                self.stop()
+            finally:
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
 
 
 class FrameProgress:
     """What the launcher sees of the frames (on its router session): which are finished, how far the sink
     has printed, and the results the sink has not printed yet (to give a restarted sink)."""
 
-    def __init__(self, topics: Topics):
-        self.topics = topics
+    def __init__(self, topics: Topics, database: str):
+        self.topics, self.database = topics, database
         self.finished_below = 0        # every frame before this one is finished ...
         self.finished: set[int] = set()  # ... and so are these, after it (bounded by the frames in flight)
         self.printed = 0
-        self.unprinted: dict[int, tuple[str, bytes]] = {}  # frame id -> (key, payload), for a restarted sink
+        self.unprinted = HeldResults()  # frame id -> (key, payload), for a restarted sink
         self.end: tuple[str, bytes] | None = None
         self._lock = threading.Lock()
 
@@ -214,7 +230,7 @@ class FrameProgress:
     def _on_sample(self, sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         try:
-            msg = decode(payload, key, self._expect.get(key))
+            msg = decode(payload, key, self._expect.get(key), self.topics.run, self.database)
         except MessageError as exc:
             if key == self.topics.printed:  # the launcher is its only reader
                 log(f"dropped a message: {exc}")
@@ -222,14 +238,19 @@ class FrameProgress:
         with self._lock:
             if isinstance(msg, SinkProgress):
                 self.printed = max(self.printed, msg.next_frame)
-                for frame_id in [f for f in self.unprinted if f < self.printed]:
-                    del self.unprinted[frame_id]
+                for frame_id in self.unprinted.below(self.printed):
+                    self.unprinted.pop(frame_id)
             elif key == self.topics.end:
                 self.end = (key, payload)
+            elif msg.frame_id >= self.finished_below + self.unprinted.horizon:
+                log(f"ignored a result: frame {msg.frame_id} is not within {self.unprinted.horizon} frames of "
+                    f"frame {self.finished_below}: not a frame of this run")
             else:
                 self._finish(msg.frame_id)
                 if msg.frame_id >= self.printed:
-                    self.unprinted.setdefault(msg.frame_id, (key, payload))
+                    refused = self.unprinted.add(msg.frame_id, (key, payload), len(payload), self.printed)
+                    if refused:
+                        log(f"a result not kept for a restarted sink: {refused}")
 
     def _finish(self, frame_id: int) -> None:
         if frame_id >= self.finished_below:
@@ -247,7 +268,7 @@ class FrameProgress:
     def replay_to_sink(self, session: zenoh.Session) -> int:
         """Publish again the results the sink has not printed (and the end of stream); how many."""
         with self._lock:
-            pending = [self.unprinted[f] for f in sorted(self.unprinted)] + ([self.end] if self.end else [])
+            pending = [self.unprinted.items[f][0] for f in sorted(self.unprinted.items)] + ([self.end] if self.end else [])
         for key, payload in pending:
             session.put(key, payload)
         return len(pending)
@@ -322,7 +343,8 @@ class Supervisor:
             sent = self.graph.progress.replay_to_sink(self.graph.session)
             log(f"gave the restarted sink {sent} results it had not printed")
         elif spec.stage not in ("source", "coarse", "fine"):  # workers' clusters were reassigned already
-            self.graph.session.put(self.graph.topics.restarted, encode(StageRestarted(name, spec.stage, reason, n)))
+            self.graph.session.put(self.graph.topics.restarted, encode(StageRestarted(name, spec.stage, reason, n),
+                                                                       self.graph.run_id, self.graph.database))
 
 
 def check_credentials(path: str | None) -> None:
@@ -370,10 +392,13 @@ def cmd_launch(args) -> int:
         fail(str(exc))
     from common.models import ModelError, load_database
     try:
-        if not load_database(str(models))[0].models:  # its faulty files are logged by the matching stage
-            fail(f"model database {models}: no loadable models")
+        db, errors = load_database(str(models))  # once per run: the stages load its snapshot
     except ModelError as exc:
         fail(str(exc))
+    for line in errors:
+        log(line)
+    if not db.models:
+        fail(f"model database {models}: no loadable models")
     overrides = {**flow.config, **parse_set_options(args.set)}
     if args.seed is not None:
         overrides["seed"] = args.seed
@@ -385,7 +410,7 @@ def cmd_launch(args) -> int:
         fail(f"{args.dataflow or DEFAULT_DATAFLOW}: config: {exc}")
     from common.recording import RecordingError
     try:
-        graph = Graph(flow, str(models), camera, overrides, source, args.json, args.frames, args.cv_threads,
+        graph = Graph(flow, db, camera, overrides, source, args.json, args.frames, args.cv_threads,
                       args.record, args.live_fps)
         return graph.run()
     except (RuntimeError, RecordingError) as exc:
@@ -399,15 +424,15 @@ def cmd_worker(args) -> int:
     worker_id = args.id or f"{socket.gethostname()}-{os.getpid()}"
     check_credentials(args.credentials)
     spec = NodeSpec(f"worker-{worker_id}", "coarse", args.connect, args.prefix,
-                    options={"worker_id": worker_id, "passes": passes, "cv_threads": 1},
+                    options={"worker_id": worker_id, "passes": passes, "cv_threads": 1,
+                             "connect_wait_s": args.connect_wait},
                     credentials=args.credentials or "")
     from stages import worker
     log(f"worker {worker_id} serving {', '.join(passes)} on {args.connect}")
     try:
-        worker.run(spec)
-    except zenoh.ZError:
-        fail(f"cannot connect to {args.connect}" + (" with those credentials" if args.credentials else
-                                                    " (does the graph need --credentials?)"))
+        worker.run(spec)  # joins the graph running there: its run id, from the launcher
+    except ConnectError as exc:
+        fail(str(exc))
     return 0
 
 
@@ -436,4 +461,6 @@ def add_commands(sub) -> None:
     p.add_argument("--prefix", default="moped/")
     p.add_argument("--id", help="worker id (default HOST-PID)")
     p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
+    p.add_argument("--connect-wait", type=float, default=30.0, metavar="S",
+                   help="keep trying to reach the graph for S seconds, with back-off (default 30)")
     p.set_defaults(func=cmd_worker)

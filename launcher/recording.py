@@ -13,7 +13,7 @@ import zenoh
 from common.camera import Camera
 from common.recording import LiveRecording, Recorder, RecordingError, percentiles, replay, topic_filter, trace_info
 from common.topics import Topics
-from stages.node import session_config
+from stages.node import ConnectError, graph_info, open_client
 
 
 def log(text: str) -> None:
@@ -42,11 +42,9 @@ def _open_client(endpoint: str, credentials: str | None) -> zenoh.Session:
     from common.access import AccessError
     from launcher.cli import fail
     try:
-        return zenoh.open(session_config("client", connect=[endpoint], credentials=credentials))
-    except AccessError as exc:
+        return open_client(endpoint, credentials)
+    except (AccessError, ConnectError) as exc:
         fail(str(exc))
-    except zenoh.ZError:
-        fail(f"cannot connect to {endpoint}" + (" (with those credentials)" if credentials else ""))
 
 
 def _until_signal():
@@ -74,7 +72,7 @@ def cmd_record(args) -> int:
             fail(str(exc))
         log(f"recording {', '.join(args.topics) or Topics(args.prefix).everything} from {args.connect} "
             f"to {args.out} (Ctrl-C to stop)")
-        while not stop.wait(0.2):
+        while not stop.wait(0.2) and live.error is None:  # a failed write ends the recording at once
             pass
         try:
             live.close()
@@ -97,8 +95,13 @@ def cmd_replay(args) -> int:
     stop = _until_signal()
     session = _open_client(args.connect, args.credentials)
     try:
+        try:
+            graph = graph_info(session, args.prefix, wait_s=3.0)
+        except ConnectError:
+            graph = None
+            log(f"no graph answered on {args.prefix}graph: publishing the messages as recorded")
         n = replay(args.file, session, args.topics, args.rate, args.fast, args.loop, args.start, args.prefix,
-                   running=lambda: not stop.is_set())
+                   running=lambda: not stop.is_set(), graph=graph)
     except RecordingError as exc:
         fail(str(exc))
     finally:

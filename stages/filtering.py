@@ -3,14 +3,13 @@ import time
 
 from common.merging import filter_poses
 from common.messages import DetectionData, Detections, stamp
-from common.models import load_database
 from common.pipeline import to_detections
 from stages.node import Node, NodeSpec, PassCollector, matches_from, stage_main
 
 
 def run(spec: NodeSpec) -> None:
     config, camera = spec.detector_config(), spec.camera_model()
-    db, _ = load_database(spec.models)  # its faulty files are logged by the matching stage
+    db = spec.model_database()
     corners = [m.bbox_corners() for m in db.models]
     node = Node(spec)
     collector = PassCollector(node, "fine")

@@ -4,15 +4,12 @@ import time
 from common.features import Features
 from common.matching import MatchIndex, match_features
 from common.messages import FeaturesMsg, MatchesMsg, stamp
-from common.models import load_database
-from stages.node import Node, NodeSpec, log, stage_main
+from stages.node import Node, NodeSpec, stage_main
 
 
 def run(spec: NodeSpec) -> None:
     config = spec.detector_config()
-    db, errors = load_database(spec.models)
-    for line in errors if spec.replica == 0 else []:  # once per graph
-        log(spec.node, line)
+    db = spec.model_database()
     index = MatchIndex(db, config.matching)
     node = Node(spec)
     node.subscribe(node.topics.features(spec.replica), FeaturesMsg)

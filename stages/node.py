@@ -3,8 +3,9 @@
 A stage is a small loop over incoming events (as in dora-rs's Python nodes): ``node.subscribe`` topics,
 ``node.run(handler)`` calls ``handler(topic, message)`` for each decoded message and the stage publishes its
 result with ``node.put``. A message that does not decode, or that the handler fails on, is logged as one
-line naming the topic and the fault, and the loop goes on. SIGTERM, SIGINT or the death of the launcher
-ends the loop cleanly.
+line naming the topic and the fault, and the loop goes on; so is a message of another graph run or model
+database (``NodeSpec.run``, ``NodeSpec.database``), which is dropped. SIGTERM or SIGINT ends the loop
+cleanly; a stage the launcher started dies with it (a parent-death signal), even inside a long handler.
 
 The inbox holds ``queue_size`` frames' worth of messages (a frame brings a stage up to
 ``INBOX_MESSAGES_PER_FRAME`` messages: matches, a plan, one result per worker): with ``backpressure`` a full
@@ -18,6 +19,7 @@ import argparse
 import json
 import os
 import queue
+import re
 import signal
 import sys
 import threading
@@ -37,6 +39,9 @@ from common.topics import Topics
 
 
 INBOX_MESSAGES_PER_FRAME = 16
+
+
+ROUTER_ACCEPT_PENDING, ROUTER_ACCEPT_TIMEOUT_MS = 512, 2000
 
 
 def session_config(mode: str, listen: list[str] = (), connect: list[str] = (),
@@ -63,6 +68,13 @@ def session_config(mode: str, listen: list[str] = (), connect: list[str] = (),
     # backs off 1 s, 2 s, 4 s; a flat 1 s brings a worker back within a second of its link's return.
     # (The first connection is unchanged: one try, and a client exits if its router is not there.)
     conf.insert_json5("connect/retry", "{period_init_ms: 1000, period_max_ms: 1000, period_increase_factor: 2}")
+    if mode == "router":
+        # A connection counts as pending until its zenoh handshake completes. zenoh's defaults (100 pending,
+        # 10 s each) let 100 idle TCP connections refuse every new session for 10 s; 512 pending for 2 s
+        # each (the handshake takes milliseconds on a LAN) keeps the graph joinable, and clients retry with
+        # back-off (open_client) for what remains. 512 stays well under the usual 1024 open-file limit.
+        conf.insert_json5("transport/unicast/accept_pending", str(ROUTER_ACCEPT_PENDING))
+        conf.insert_json5("transport/unicast/accept_timeout", str(ROUTER_ACCEPT_TIMEOUT_MS))
     if credentials:
         user, password = login(credentials)
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
@@ -70,6 +82,61 @@ def session_config(mode: str, listen: list[str] = (), connect: list[str] = (),
         if mode == "router":
             conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(Path(credentials).resolve())))
     return conf
+
+
+class ConnectError(RuntimeError):
+    """A router that cannot be reached (or refuses the login); one line naming the endpoint."""
+
+
+class JoinError(RuntimeError):
+    """A process that must not join this graph (another model database); one line saying why."""
+
+
+ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/(\[[0-9a-fA-F:.]+\]|[\w.-]+):\d{1,5}")
+CONNECT_WAIT_S = 30.0
+
+
+def check_endpoint(endpoint: str) -> None:
+    """ConnectError unless ``endpoint`` has the form of a zenoh endpoint, e.g. ``tcp/127.0.0.1:7447``."""
+    if not ENDPOINT.fullmatch(endpoint):
+        raise ConnectError(f"--connect '{endpoint}': not a zenoh endpoint (expected PROTO/HOST:PORT, "
+                           f"e.g. tcp/127.0.0.1:7447)")
+
+
+def open_client(endpoint: str, credentials: str | None = None, wait_s: float = CONNECT_WAIT_S) -> zenoh.Session:
+    """A client session to the router at ``endpoint``, retrying with back-off (0.25 s doubling to 4 s) for
+    up to ``wait_s``: a router that is restarting, or busy refusing a flood of idle connections, is waited
+    for. ConnectError (one line) when it never answers."""
+    check_endpoint(endpoint)
+    deadline, pause = time.time() + wait_s, 0.25
+    while True:
+        try:
+            return zenoh.open(session_config("client", connect=[endpoint], credentials=credentials))
+        except zenoh.ZError:
+            if time.time() + pause > deadline:
+                hint = " with those credentials (is the graph running there?)" if credentials else \
+                    " (is the graph running there? does it need --credentials?)"
+                raise ConnectError(f"cannot connect to {endpoint} within {wait_s:g} s{hint}") from None
+        time.sleep(pause)
+        pause = min(pause * 2, 4.0)
+
+
+def graph_info(session: zenoh.Session, prefix: str = "moped/", wait_s: float = 10.0):
+    """The running graph's GraphInfo (run id, database hash), asked of its launcher; ConnectError when no
+    graph answers under ``prefix`` within ``wait_s``."""
+    from common.messages import GraphInfo
+    key = Topics(prefix).graph
+    deadline = time.time() + wait_s
+    while time.time() < deadline:
+        for reply in session.get(key, timeout=min(2.0, wait_s)):
+            if reply.ok is not None:
+                try:
+                    return decode(reply.ok.payload.to_bytes(), key, GraphInfo)
+                except MessageError as exc:
+                    raise ConnectError(f"graph at {key}: {exc}") from None
+        time.sleep(0.2)
+    raise ConnectError(f"no graph answered on {key} within {wait_s:g} s (is moped launch running with "
+                       f"prefix {prefix}?)")
 
 
 def log(node: str, text: str) -> None:
@@ -93,9 +160,25 @@ class NodeSpec:
     camera: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)
     credentials: str = ""  # a credentials file's path (common.access), when the graph needs a login
+    run: str = ""  # the graph's run id: every message sent carries it, every message of another run is dropped
+    database: str = ""  # the model database's content hash (common.models.database_hash), likewise
 
     def detector_config(self) -> DetectorConfig:
         return DetectorConfig().with_overrides(self.config)
+
+    def model_database(self):
+        """The run's model database (the launcher's snapshot); JoinError when its content hash is not the
+        run's: a process with another database must not join, or its model indices would name other models."""
+        from common.models import ModelError, database_hash, load_database
+        try:
+            db, errors = load_database(self.models)
+        except ModelError as exc:
+            raise JoinError(str(exc)) from None
+        found = database_hash(db)
+        if errors or found != self.database:
+            raise JoinError(f"model database {self.models} is {found[:12]}, this graph's is {self.database[:12]}"
+                            f"{f' ({errors[0]})' if errors else ''}: refusing to join")
+        return db
 
     def camera_model(self) -> Camera:
         return Camera.from_dict(self.camera)
@@ -106,9 +189,12 @@ class Node:
 
     def __init__(self, spec: NodeSpec):
         self.spec = spec
-        self.topics = Topics(spec.prefix)
-        self.session = zenoh.open(session_config("client", connect=[spec.endpoint],
-                                                 credentials=spec.credentials or None))
+        self.session = open_client(spec.endpoint, spec.credentials or None,
+                                   float(spec.options.get("connect_wait_s", CONNECT_WAIT_S)))
+        if not spec.run:  # started outside the launcher (moped worker): join the graph that is running
+            info = graph_info(self.session, spec.prefix)
+            spec.run, spec.database = info.run_id, info.database_hash
+        self.topics = Topics(spec.prefix, spec.run)
         self.inbox: queue.Queue = queue.Queue(maxsize=max(1, spec.queue_size) * INBOX_MESSAGES_PER_FRAME)
         self.dropped = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -155,7 +241,11 @@ class Node:
                 self._publishers[key] = self.session.declare_publisher(
                     key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
             publisher = self._publishers[key]
-        publisher.put(encode(message))
+        publisher.put(encode(message, self.spec.run, self.spec.database))
+
+    def decode(self, data: bytes, topic: str, expect: type | None = None):
+        """The message in ``data`` if it is of this graph's run and database (else MessageError)."""
+        return decode(data, topic, expect, self.spec.run, self.spec.database)
 
     @property
     def running(self) -> bool:
@@ -174,7 +264,7 @@ class Node:
                     continue
                 message = None
                 try:
-                    message = decode(data, topic, expect)
+                    message = self.decode(data, topic, expect)
                     handler(topic, message)
                 except MessageError as exc:
                     log(self.spec.node, f"dropped a message: {exc}")
@@ -222,7 +312,7 @@ class WorkerPool:
 
     def _on_result(self, sample: zenoh.Sample) -> None:
         try:
-            msg = decode(sample.payload.to_bytes(), str(sample.key_expr), Hypotheses)
+            msg = self.node.decode(sample.payload.to_bytes(), str(sample.key_expr), Hypotheses)
         except MessageError:
             return  # the collector that consumes these logs it
         with self._lock:
@@ -267,7 +357,7 @@ class WorkerPool:
             for worker, idx in plan.items():
                 if idx:
                     self._send(Work(work.frame_id, work.pass_name, work.pass_index, worker, work.K, work.ransac,
-                                    work.seed, [work.clusters[i] for i in idx], work.stamps))
+                                    work.seed, [work.clusters[i] for i in idx], work.stamps, self.deadline_s))
 
     def _send(self, work: Work) -> None:
         with self._lock:
@@ -299,17 +389,75 @@ class WorkerPool:
             if idx:
                 data = [ClusterData(clusters[i].id, clusters[i].model, clusters[i].idx, clusters[i].xy,
                                     clusters[i].xyz) for i in idx]
-                self._send(Work(frame_id, self.pass_name, pass_index, worker, K, ransac, seed, data, stamps))
+                self._send(Work(frame_id, self.pass_name, pass_index, worker, K, ransac, seed, data, stamps,
+                                self.deadline_s))
+
+
+def die_with_parent() -> None:
+    """Have the kernel SIGKILL this process when its parent (the launcher) dies, however it dies: a stage
+    orphaned by ``kill -9`` of its launcher must not finish a long handler and then join the next graph on
+    the same endpoint. Linux only (prctl PR_SET_PDEATHSIG); elsewhere ``Node.running`` polls the parent."""
+    parent = os.getppid()
+    if sys.platform.startswith("linux"):
+        import ctypes
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+    if os.getppid() != parent:  # the parent died before the signal was armed
+        os._exit(1)
+
+
+class HeldResults:
+    """Frame results held until they can be used (printed in order, given to a restarted sink), bounded:
+    only frame ids in [``base``, ``base + horizon``) are taken (a result further ahead is of no frame the
+    source can have sent), and at most ``max_bytes`` in all. ``add`` says why it refused, in one line."""
+
+    HORIZON, MAX_BYTES = 10_000, 256 << 20
+
+    def __init__(self, horizon: int = HORIZON, max_bytes: int = MAX_BYTES):
+        self.horizon, self.max_bytes = horizon, max_bytes
+        self.items: dict[int, tuple[object, int]] = {}
+        self.bytes = 0
+
+    def add(self, frame_id: int, item, size: int, base: int) -> str | None:
+        """Hold ``item`` (``size`` bytes) for ``frame_id`` unless one is held already; the reason if refused."""
+        if frame_id in self.items:
+            return None
+        if not base <= frame_id < base + self.horizon:
+            return f"frame {frame_id} is not within {self.horizon} frames of frame {base}: not a frame of this run"
+        if self.bytes + size > self.max_bytes:
+            return f"{self.bytes / 2**20:.0f} MiB of results are held already (at most {self.max_bytes >> 20} MiB)"
+        self.items[frame_id] = (item, size)
+        self.bytes += size
+        return None
+
+    def pop(self, frame_id: int):
+        item, size = self.items.pop(frame_id)
+        self.bytes -= size
+        return item
+
+    def __contains__(self, frame_id: int) -> bool:
+        return frame_id in self.items
+
+    def below(self, frame_id: int) -> list[int]:
+        return [f for f in self.items if f < frame_id]
 
 
 def stage_main(run) -> None:
-    """Entry point of ``python -m stages.<stage> --spec JSON``: build the spec, run the stage."""
+    """Entry point of ``python -m stages.<stage> --spec JSON``: build the spec, run the stage; a router
+    that cannot be reached is one line and exit code 3, a process refusing to join (JoinError) exit code 4."""
+    die_with_parent()
     parser = argparse.ArgumentParser()
     parser.add_argument("--spec", required=True, help="the node's NodeSpec as JSON")
     spec = NodeSpec(**json.loads(parser.parse_args().spec))
     import cv2
     cv2.setNumThreads(int(spec.options.get("cv_threads", 1)))
-    run(spec)
+    try:
+        run(spec)
+    except ConnectError as exc:
+        log(spec.node, str(exc))
+        sys.exit(3)
+    except JoinError as exc:
+        log(spec.node, str(exc))
+        sys.exit(4)
 
 
 class PassCollector:

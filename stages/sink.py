@@ -2,36 +2,57 @@
 source's EndOfStream says every frame is accounted for (detected or dropped).
 
 Each frame is printed once (a frame sent again after a stage restart may come twice); after printing, the
-sink says how far it got (SinkProgress), so that a restarted sink resumes there (``options.resume_next``)."""
+sink says how far it got (SinkProgress), so that a restarted sink resumes there (``options.resume_next``).
+Results waiting for an earlier frame are held within bounds (``HeldResults``). An end of stream is taken
+only from the source: it must carry the secret the launcher gave both (``options.end_token``) and must not
+contradict the frames already seen; anything else is named in one line and ignored.
+"""
 from __future__ import annotations
 
 import sys
 import time
 
-from common.messages import Detections, EndOfStream, FrameDropped, SinkProgress
+from common.messages import Detections, EndOfStream, FrameDropped, SinkProgress, encode
 from common.pipeline import Detection
-from stages.node import Node, NodeSpec, log, stage_main
+from stages.node import HeldResults, Node, NodeSpec, log, stage_main
 
 
 def run(spec: NodeSpec) -> None:
     from launcher.cli import format_result
     node = Node(spec)
     as_json = bool(spec.options.get("json"))
+    end_token = spec.options.get("end_token", "")
     node.subscribe(node.topics.detections, Detections)
     node.subscribe(node.topics.dropped, FrameDropped)
     node.subscribe(node.topics.end, EndOfStream)
     node.announce()
-    ready: dict[int, Detections | FrameDropped] = {}
-    state = {"next": int(spec.options.get("resume_next", 0)), "total": None}
+    ready = HeldResults()
+    state = {"next": int(spec.options.get("resume_next", 0)), "total": None, "seen": -1}
+
+    def hold(frame_id: int, item, size: int) -> None:
+        refused = ready.add(frame_id, item, size, state["next"])
+        if refused and state["next"] <= frame_id < state["next"] + ready.horizon:  # full: the frame is lost, say so
+            ready.add(frame_id, FrameDropped(frame_id, getattr(item, "name", ""), "sink", refused), 0, state["next"])
+        elif refused:
+            log(spec.node, f"ignored a result: {refused}")
+            return
+        state["seen"] = max(state["seen"], frame_id)
 
     def on_message(topic: str, msg) -> None:
         start = state["next"]
         if isinstance(msg, EndOfStream):
+            if end_token and msg.token != end_token:
+                log(spec.node, f"ignored an end of stream at {msg.frames} frames: not the source's")
+                return
+            last = max(state["seen"], state["next"] - 1)
+            if msg.frames <= last:
+                log(spec.node, f"ignored an end of stream at {msg.frames} frames: frame {last} exists")
+                return
             state["total"] = msg.frames
             for frame_id in msg.dropped:
-                ready.setdefault(frame_id, FrameDropped(frame_id, "", "source", "graph busy"))
+                hold(frame_id, FrameDropped(frame_id, "", "source", "graph busy"), 0)
         elif msg.frame_id >= start:
-            ready.setdefault(msg.frame_id, msg)
+            hold(msg.frame_id, msg, len(encode(msg)) if isinstance(msg, Detections) else 256)
         while state["next"] in ready:
             out = ready.pop(state["next"])
             if isinstance(out, Detections):

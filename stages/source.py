@@ -5,6 +5,7 @@ older one dropped. The source ends (EndOfStream) once every frame it produced ha
 from __future__ import annotations
 
 import glob
+import os
 import queue
 import threading
 import time
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import cv2
 
+from common.features import ImageError, check_image_file, quietly, read_image_file
 from common.messages import EndOfStream, Frame, FrameDropped, MessageError, StageRestarted, decode
 from stages.node import Node, NodeSpec, log, stage_main
 
@@ -45,18 +47,42 @@ def mcap_frames(path: str):
 
 
 def check_source(spec: str) -> None:
-    """SourceError (one line) for a --source that is malformed or, for a recording, unreadable or frameless."""
+    """SourceError (one line) for a --source that is malformed, whose images are missing or unreadable, whose
+    video does not open, or whose recording is unreadable or frameless: refused before the graph starts."""
     kind, arg = parse_source(spec)
-    if kind == "mcap" and next(mcap_frames(arg), None) is None:
+    if kind == "images":
+        image_files(arg)
+    if kind == "video":
+        if not Path(arg).is_file():
+            raise SourceError(f"--source video:{arg}: no such file")
+        capture, said = quietly(cv2.VideoCapture, arg)
+        opened = capture.isOpened()
+        capture.release()
+        if not opened:
+            raise SourceError(f"--source video:{arg}: cannot open as a video" + (f" ({said})" if said else ""))
+    if kind == "mcap" and sum(1 for _ in mcap_frames(arg)) == 0:  # read to the end: a corrupt chunk fails here
         raise SourceError(f"--source mcap: recording {arg}: no moped/Frame messages")
 
 
 def image_files(arg: str) -> list[str]:
+    """The images ``--source images:ARG`` names: a folder's, one file, or a glob's matches (a name that exists
+    is taken as is: ``shot[1].jpg`` is a file, not a pattern). SourceError when there are none or one is
+    not a regular file of at most MAX_IMAGE_BYTES (``check_image_file``)."""
     path = Path(arg)
-    files = sorted(str(p) for p in path.iterdir() if p.is_file()) if path.is_dir() else sorted(glob.glob(arg))
+    if path.is_dir():
+        files = sorted(str(p) for p in path.iterdir() if p.is_file())
+    else:
+        files = [arg] if path.exists() else sorted(glob.glob(arg))
     files = [f for f in files if Path(f).suffix.lower() in IMAGE_SUFFIXES]
     if not files:
         raise SourceError(f"--source images:{arg}: no .jpg/.jpeg/.png files")
+    for f in files:
+        try:
+            check_image_file(os.stat(f), f)
+        except OSError as exc:
+            raise SourceError(f"--source images:{arg}: {f}: {exc.strerror or exc}") from None
+        except ImageError as exc:
+            raise SourceError(f"--source images:{arg}: {exc}") from None
     return files
 
 
@@ -65,7 +91,7 @@ def frames(spec: str):
     kind, arg = parse_source(spec)
     if kind == "images":
         for f in image_files(arg):
-            yield f, IMAGE_SUFFIXES[Path(f).suffix.lower()], Path(f).read_bytes(), []
+            yield f, IMAGE_SUFFIXES[Path(f).suffix.lower()], read_image_file(f), []
         return
     if kind == "mcap":
         for frame in mcap_frames(arg):
@@ -104,7 +130,7 @@ class FrameWindow:
 
     def on_done(self, sample) -> None:
         try:
-            frame_id = decode(sample.payload.to_bytes(), str(sample.key_expr)).frame_id
+            frame_id = self.node.decode(sample.payload.to_bytes(), str(sample.key_expr)).frame_id
         except MessageError:
             return
         with self._cv:
@@ -113,7 +139,7 @@ class FrameWindow:
 
     def on_restarted(self, sample) -> None:
         try:
-            event = decode(sample.payload.to_bytes(), str(sample.key_expr), StageRestarted)
+            event = self.node.decode(sample.payload.to_bytes(), str(sample.key_expr), StageRestarted)
         except MessageError as exc:
             log(self.node.spec.node, f"dropped a message: {exc}")
             return
@@ -242,7 +268,7 @@ def run(spec: NodeSpec) -> None:
             window.send(item)
     window.wait(lambda: not window.inflight)
     if total is not None and node.running:
-        node.put(node.topics.end, EndOfStream(total, []))
+        node.put(node.topics.end, EndOfStream(total, [], token=spec.options.get("end_token", "")))
     node.close()
 
 

@@ -2,14 +2,44 @@
 
 A worker serves the passes named in ``options.passes`` (``coarse``, ``fine`` or both, as ``moped worker``
 attaches), announcing one liveliness token per pass; the schedulers send it work from their next frame on.
+Work whose parameters are out of bounds (``check_work``) is refused in one line, and work still running at
+its deadline is given up (the scheduler has given it to another worker by then): a forged or absurd
+message cannot hold a worker.
 """
 import time
 
+import numpy as np
+
 from common.clustering import Cluster
-from common.config import RansacConfig
+from common.config import ConfigError, RansacConfig
 from common.messages import HypothesisData, Hypotheses, Work, stamp
-from common.pose import estimate_cluster_poses
-from stages.node import Node, NodeSpec, stage_main
+from common.pose import DeadlineExceeded, estimate_cluster_poses
+from stages.node import Node, NodeSpec, log, stage_main
+
+MAX_DEADLINE_S = 3600.0
+
+
+def check_work(work: Work) -> RansacConfig:
+    """The pass's RANSAC configuration, once every parameter the message brings is in bounds; ValueError
+    (one line) otherwise."""
+    try:
+        config = RansacConfig(**work.ransac)
+    except TypeError as exc:
+        raise ValueError(f"ransac parameters: {exc}") from None
+    except ConfigError as exc:
+        raise ValueError(str(exc)) from None
+    K = work.K
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"camera matrix K of shape {K.shape} is not a finite 3x3 with positive focal lengths")
+    if not 0 < work.deadline_s <= MAX_DEADLINE_S:
+        raise ValueError(f"deadline_s={work.deadline_s!r} is outside (0, {MAX_DEADLINE_S:g}]")
+    for c in work.clusters:
+        n = len(c.idx)
+        if c.idx.ndim != 1 or c.xy.shape != (n, 2) or c.xyz.shape != (n, 3) \
+                or not (np.all(np.isfinite(c.xy)) and np.all(np.isfinite(c.xyz))):
+            raise ValueError(f"cluster {c.id}: idx {c.idx.shape}, xy {c.xy.shape}, xyz {c.xyz.shape} are not "
+                             f"n, (n, 2), (n, 3) finite")
+    return config
 
 
 def run(spec: NodeSpec) -> None:
@@ -23,12 +53,24 @@ def run(spec: NodeSpec) -> None:
     def on_work(topic: str, work: Work) -> None:
         start = time.time()
         t0 = time.perf_counter()
-        config = RansacConfig(**work.ransac)
+        try:
+            config = check_work(work)
+        except ValueError as exc:
+            log(spec.node, f"topic {topic}: refused work for frame {work.frame_id}: {exc}")
+            return
+        stop_at = time.monotonic() + work.deadline_s
         results = []
-        for c in work.clusters:
-            hyps = estimate_cluster_poses(Cluster(c.id, c.model, c.idx, c.xy, c.xyz), work.K, config, work.seed,
-                                          work.pass_index)
-            results.append([HypothesisData(h.model, h.rvec, h.tvec, h.support) for h in hyps])
+        try:
+            for c in work.clusters:
+                hyps = estimate_cluster_poses(Cluster(c.id, c.model, c.idx, c.xy, c.xyz), work.K, config,
+                                              work.seed, work.pass_index, stop_at)
+                results.append([HypothesisData(h.model, h.rvec, h.tvec, h.support) for h in hyps])
+                if time.monotonic() > stop_at and len(results) < len(work.clusters):
+                    raise DeadlineExceeded(f"{len(results)} of {len(work.clusters)} clusters done")
+        except DeadlineExceeded as exc:
+            log(spec.node, f"frame {work.frame_id}: gave its {work.pass_name} work up at the {work.deadline_s:g} s "
+                           f"deadline ({exc}); the scheduler has reassigned it")
+            return
         ms = (time.perf_counter() - t0) * 1000
         node.put(node.topics.hypotheses(work.pass_name),
                  Hypotheses(work.frame_id, work.pass_name, worker, [c.id for c in work.clusters], results, ms,

@@ -11,7 +11,7 @@ import zenoh
 from common.access import AccessError, login, read_credentials
 from common.messages import Detections, EndOfStream, Frame, decode, encode
 from launcher.demo import ensure_demo
-from stages.node import session_config
+from stages.node import graph_info, session_config
 from test_graph import ROOT, Launch, assert_same, in_process
 
 
@@ -49,11 +49,11 @@ def test_only_configured_users_can_publish_frames_or_receive_results(tmp_path):
     intruder = zenoh.open(session_config("peer", connect=[endpoint]))
     overheard = []
     intruder.declare_subscriber("moped/**", lambda s: overheard.append(str(s.key_expr)))
-    worker = subprocess.run([sys.executable, "-m", "launcher.cli", "worker", "--connect", endpoint],
-                            cwd=ROOT, capture_output=True, text=True, timeout=60)
+    worker = subprocess.run([sys.executable, "-m", "launcher.cli", "worker", "--connect", endpoint,
+                             "--connect-wait", "2"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert worker.returncode != 0
-    assert worker.stderr.strip().splitlines()[-1] == \
-        f"moped: error: cannot connect to {endpoint} (does the graph need --credentials?)"
+    assert worker.stderr.strip().splitlines()[-1] == f"moped: error: cannot connect to {endpoint} within 2 s " \
+                                                     f"(is the graph running there? does it need --credentials?)"
 
     images = sorted(demo.images.iterdir())
     results: dict[int, Detections] = {}
@@ -68,11 +68,13 @@ def test_only_configured_users_can_publish_frames_or_receive_results(tmp_path):
     try:
         session.declare_subscriber("moped/detections", on_detections)
         launch.wait_ready()
+        graph = graph_info(session)
         intruder.put("moped/frames/0", encode(Frame(len(images), "intruder.png", "png", images[0].read_bytes())))
         for i, path in enumerate(images):
-            session.put("moped/frames/0", encode(Frame(i, str(path), "png", path.read_bytes())))
+            session.put("moped/frames/0", encode(Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
+                                                 graph.database_hash))
         assert all_in.wait(120), "".join(launch.stderr)
-        session.put("moped/control/end", encode(EndOfStream(len(images))))
+        session.put("moped/control/end", encode(EndOfStream(len(images)), graph.run_id, graph.database_hash))
         printed = launch.results()
     finally:
         session.close()

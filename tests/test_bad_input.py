@@ -37,7 +37,7 @@ from common.topics import Topics
 from launcher.cli import main
 from launcher.demo import ensure_demo
 from launcher.graph import DEFAULT_DATAFLOW
-from stages.node import session_config
+from stages.node import graph_info, session_config
 from test_graph import Launch, assert_same, in_process
 
 TOPICS = Topics()
@@ -152,6 +152,7 @@ def test_garbage_on_every_topic_and_bad_frames_give_one_line_each_and_the_graph_
     launch = Launch("--source", "external", "--models", str(models), "--intrinsics", "700,700,320,240")
     endpoint = launch.wait_ready()
     session = zenoh.open(session_config("client", connect=[endpoint]))
+    graph = graph_info(session)  # good messages carry the graph's run id and database hash
     finished: dict[int, object] = {}
     cond = threading.Condition()
 
@@ -180,7 +181,7 @@ def test_garbage_on_every_topic_and_bad_frames_give_one_line_each_and_the_graph_
         for frame in frames:
             with cond:
                 assert cond.wait_for(lambda: frame.frame_id - len(finished) < 4, 60), "graph stalled"
-            put(TOPICS.frames(0), encode(frame))
+            put(TOPICS.frames(0), encode(frame, graph.run_id, graph.database_hash))
 
     try:
         session.declare_subscriber(TOPICS.detections, on_result)
@@ -197,7 +198,7 @@ def test_garbage_on_every_topic_and_bad_frames_give_one_line_each_and_the_graph_
         time.sleep(0.5)  # the last garbage is logged by now (it was sent before the last frames)
         gone = [name for name, pid in pids.items() if not Path(f"/proc/{pid}").exists()]
         assert not gone, f"died: {gone}\n" + "".join(launch.stderr)
-        put(TOPICS.end, encode(EndOfStream(len(plan))))
+        put(TOPICS.end, encode(EndOfStream(len(plan)), graph.run_id, graph.database_hash))
         results = launch.results()
     finally:
         session.close()
@@ -219,8 +220,8 @@ def test_garbage_on_every_topic_and_bad_frames_give_one_line_each_and_the_graph_
         assert msg.reason.startswith(f"{frame.name}: ") and fault in msg.reason and "\n" not in msg.reason, msg
         expected[("extraction", f"frame {frame.frame_id}: {msg.reason}")] += 1
         expected[("sink", f"frame {frame.frame_id} ({frame.name}) dropped by extraction: {msg.reason}")] += 1
-    # The malformed model: one line, from the matching stage (the filtering stage loads it quietly).
-    expected[("matching", model_errors[0])] += 1
+    # The malformed model: one line, from the launcher, which loads the database once for the run.
+    expected[("launcher", model_errors[0])] += 1
     # Each fault on a topic: one line per process that reads the topic, naming the topic and the fault.
     unlisted = Counter()
     for topic, cases in faults.items():

@@ -21,7 +21,7 @@ from common.models import load_database
 from common.pipeline import Detector
 from launcher.demo import ensure_demo
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
-from stages.node import session_config
+from stages.node import graph_info, session_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -84,11 +84,13 @@ class Launch:
 
 
 def wait_for_tokens(session, names, timeout=60):
-    """Block until the liveliness tokens of the named nodes are up."""
+    """Block until the liveliness tokens of the named nodes of the running graph (its run) are up."""
     seen = set()
-    session.liveliness().declare_subscriber("moped/alive/**", lambda s: seen.add(str(s.key_expr)), history=True)
+    run = graph_info(session).run_id
+    session.liveliness().declare_subscriber(f"moped/alive/{run}/**", lambda s: seen.add(str(s.key_expr)),
+                                            history=True)
     deadline = time.time() + timeout
-    while not all(f"moped/alive/{n}" in seen for n in names):
+    while not all(f"moped/alive/{run}/{n}" in seen for n in names):
         assert time.time() < deadline, f"not live: {names}, seen {sorted(seen)}"
         time.sleep(0.05)
 

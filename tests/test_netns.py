@@ -23,7 +23,7 @@ import zenoh
 from common.camera import load_camera
 from common.messages import Hypotheses, MessageError, decode
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
-from stages.node import session_config
+from stages.node import graph_info, session_config
 from test_graph import ROOT, Launch, assert_same, in_process
 
 REPEATS = 4  # the six real frames four times over: the run outlasts the cut (3 s lease) and the rejoin
@@ -106,7 +106,8 @@ class Watch:
         self.results: list[tuple[float, str, int]] = []  # (time, worker, frame id) of coarse Hypotheses
         self._lock = threading.Lock()
         self.session = zenoh.open(session_config("client", connect=[endpoint]))
-        self.session.liveliness().declare_subscriber(f"moped/alive/worker/coarse/{worker}", self._on_token,
+        run = graph_info(self.session).run_id
+        self.session.liveliness().declare_subscriber(f"moped/alive/{run}/worker/coarse/{worker}", self._on_token,
                                                      history=True)
         self.session.declare_subscriber("moped/hypotheses/coarse", self._on_result)
 
