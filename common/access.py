@@ -31,8 +31,11 @@ def read_credentials(path: str | Path) -> list[tuple[str, str]]:
         if not line.strip():
             continue
         user, sep, password = line.partition(":")
-        if not sep or not user or not password or user != user.strip():
+        if not sep or not user or not password:
             raise AccessError(f"credentials {path}: line {n}: expected user:password")
+        if user != user.strip() or password != password.strip():  # zenoh would compare the spaces too
+            raise AccessError(f"credentials {path}: line {n}: the user or password has leading or trailing "
+                              f"whitespace")
         pairs.append((user, password))
     if not pairs:
         raise AccessError(f"credentials {path}: no user:password line")

@@ -3,14 +3,17 @@
 The file follows dora-rs's ``dataflow.yml`` where it fits: a ``nodes:`` list, each node with an ``id``,
 ``inputs: {name: node/output}``, ``outputs``, ``queue_size`` and a ``queue_policy`` (``backpressure`` or
 ``drop-oldest``), plus ``stage`` (which MOPED step it runs; defaults to the id) and ``replicas`` (for the
-stages that scale out: extraction, matching, coarse and fine). Unknown keys and impossible graphs (a cycle,
-an input nobody produces, a stage missing or wired to the wrong producer) are rejected with one line
-naming the key.
+stages that scale out: extraction, matching, coarse and fine). Unknown keys, values of the wrong type and
+impossible graphs (a cycle, an input nobody produces, a stage missing or wired to the wrong producer) are
+rejected with one line naming the key.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import zenoh
 
 from common.config import read_yaml
 
@@ -77,6 +80,28 @@ def _unknown(keys, allowed, where: str) -> None:
         raise DataflowError(f"{where}: unknown key '{extra[0]}' (allowed: {', '.join(sorted(allowed))})")
 
 
+def _text(mapping: dict, key: str, where: str, default: str | None = None) -> str | None:
+    """``mapping[key]``, which must be a string; ``default`` when it is absent or null."""
+    value = mapping.get(key)
+    if value is None:
+        return default
+    if not isinstance(value, str):
+        raise DataflowError(f"{where}: '{key}' must be a string, got {type(value).__name__}")
+    return value
+
+
+def _prefix(value: str, where: str) -> str:
+    """The topic prefix: every topic is PREFIX/name, so it must be a zenoh key without wildcards."""
+    try:
+        zenoh.KeyExpr(value.rstrip("/"))
+    except zenoh.ZError:
+        raise DataflowError(f"{where}: 'prefix' {value!r} is not a zenoh key prefix (chunks of text between "
+                            f"single slashes, no # or ?)") from None
+    if "*" in value or "$" in value:
+        raise DataflowError(f"{where}: 'prefix' {value!r} is not a zenoh key prefix (no wildcards * or $)")
+    return value
+
+
 def parse_dataflow(doc, name: str = "dataflow.yaml", base: Path | None = None) -> Dataflow:
     """Validate a parsed YAML document; relative ``models``/``camera`` paths are taken from ``base``."""
     if not isinstance(doc, dict):
@@ -87,7 +112,7 @@ def parse_dataflow(doc, name: str = "dataflow.yaml", base: Path | None = None) -
         raise DataflowError(f"{name}: 'zenoh' must be a mapping")
     _unknown(zen, ZENOH_KEYS, f"{name}: zenoh")
     config = doc.get("config") or {}
-    if not isinstance(config, dict):
+    if not isinstance(config, dict) or not all(isinstance(k, str) for k in config):
         raise DataflowError(f"{name}: 'config' must be a mapping of DetectorConfig sections")
     raw_nodes = doc.get("nodes")
     if not isinstance(raw_nodes, list) or not raw_nodes:
@@ -98,34 +123,40 @@ def parse_dataflow(doc, name: str = "dataflow.yaml", base: Path | None = None) -
     def path(value):
         return None if value is None else str((base / value) if base and not Path(value).is_absolute() else value)
 
-    return Dataflow(nodes, str(zen.get("listen", "tcp/127.0.0.1:7447")), str(zen.get("prefix", "moped/")),
-                    path(doc.get("models")), path(doc.get("camera")), config, path(zen.get("credentials")))
+    return Dataflow(nodes, _text(zen, "listen", f"{name}: zenoh", "tcp/127.0.0.1:7447"),
+                    _prefix(_text(zen, "prefix", f"{name}: zenoh", "moped/"), f"{name}: zenoh"),
+                    path(_text(doc, "models", name)), path(_text(doc, "camera", name)), config,
+                    path(_text(zen, "credentials", f"{name}: zenoh")))
 
 
 def _parse_node(raw, where: str) -> NodeDef:
-    if not isinstance(raw, dict) or "id" not in raw:
-        raise DataflowError(f"{where}: a node needs an 'id'")
+    if not isinstance(raw, dict) or not isinstance(raw.get("id"), str):
+        raise DataflowError(f"{where}: a node needs an 'id' (a string)")
     where = f"{where} ({raw['id']})"
     _unknown(raw, NODE_KEYS, where)
-    node = NodeDef(id=str(raw["id"]), stage=str(raw.get("stage", raw["id"])),
+    node = NodeDef(id=raw["id"], stage=_text(raw, "stage", where, raw["id"]),
                    replicas=raw.get("replicas", 1), inputs=raw.get("inputs") or {},
                    outputs=raw.get("outputs") or [], queue_size=raw.get("queue_size", 8),
                    queue_policy=raw.get("queue_policy", "backpressure"), timeout_s=raw.get("timeout_s"))
     if node.stage not in STAGES:
         raise DataflowError(f"{where}: unknown stage '{node.stage}' (one of {', '.join(STAGES)})")
-    if not isinstance(node.replicas, int) or node.replicas < 1:
+    if not isinstance(node.replicas, int) or isinstance(node.replicas, bool) or node.replicas < 1:
         raise DataflowError(f"{where}: 'replicas' must be a positive integer")
     if node.replicas > 1 and node.stage not in SCALABLE:
         raise DataflowError(f"{where}: 'replicas' > 1 only for {', '.join(sorted(SCALABLE))}")
-    if not isinstance(node.queue_size, int) or node.queue_size < 1:
+    if not isinstance(node.queue_size, int) or isinstance(node.queue_size, bool) or node.queue_size < 1:
         raise DataflowError(f"{where}: 'queue_size' must be a positive integer")
     if node.queue_policy not in QUEUE_POLICIES:
         raise DataflowError(f"{where}: 'queue_policy' must be one of {', '.join(QUEUE_POLICIES)}")
     if node.timeout_s is not None and (node.stage not in TIMEOUTS or isinstance(node.timeout_s, bool)
-                                       or not isinstance(node.timeout_s, (int, float)) or node.timeout_s <= 0):
-        raise DataflowError(f"{where}: 'timeout_s' must be a positive number, for {', '.join(TIMEOUTS)} only")
-    if not isinstance(node.inputs, dict) or not isinstance(node.outputs, list):
-        raise DataflowError(f"{where}: 'inputs' must be a mapping and 'outputs' a list")
+                                       or not isinstance(node.timeout_s, (int, float))
+                                       or not 0 < node.timeout_s < math.inf):  # NaN fails this too
+        raise DataflowError(f"{where}: 'timeout_s' must be a finite positive number (seconds), for "
+                            f"{', '.join(TIMEOUTS)} only")
+    if not isinstance(node.inputs, dict) or not isinstance(node.outputs, list) or not all(
+            isinstance(v, str) for v in [*node.inputs, *node.inputs.values(), *node.outputs]):
+        raise DataflowError(f"{where}: 'inputs' must be a mapping of names to 'node/output' strings and "
+                            f"'outputs' a list of names")
     return node
 
 
