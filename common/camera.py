@@ -6,6 +6,7 @@ extraction (``undistort_points``), so every later step works with the pinhole mo
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +19,9 @@ class CameraError(ValueError):
     """A camera file or intrinsics string that cannot be used."""
 
 
+DIST_COUNTS = (0, 4, 5, 8, 12, 14)  # the numbers of distortion coefficients OpenCV takes
+
+
 @dataclass(frozen=True)
 class Camera:
     """Intrinsics of one camera. ``width``/``height`` are 0 when unknown."""
@@ -28,6 +32,20 @@ class Camera:
     dist: tuple[float, ...] = ()
     width: int = 0
     height: int = 0
+
+    def __post_init__(self):
+        """CameraError for intrinsics OpenCV cannot use, here rather than in every frame's undistortion."""
+        for name in ("fx", "fy", "cx", "cy"):
+            if not math.isfinite(getattr(self, name)):
+                raise CameraError(f"camera_matrix: {name} is {getattr(self, name)}, not a finite number")
+        if self.fx <= 0 or self.fy <= 0:
+            raise CameraError("focal lengths must be positive")
+        if len(self.dist) not in DIST_COUNTS:
+            raise CameraError(f"distortion_coefficients.data has {len(self.dist)} numbers, OpenCV takes "
+                              f"{', '.join(map(str, DIST_COUNTS[:-1]))} or {DIST_COUNTS[-1]}")
+        bad = [i for i, c in enumerate(self.dist) if not math.isfinite(c)]
+        if bad:
+            raise CameraError(f"distortion_coefficients.data[{bad[0]}] is {self.dist[bad[0]]}, not a finite number")
 
     @property
     def K(self) -> np.ndarray:
@@ -47,8 +65,12 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Camera":
-        return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
-                   tuple(float(c) for c in d.get("dist", ())), int(d.get("width", 0)), int(d.get("height", 0)))
+        """The camera of ``to_dict``'s mapping (as a stage's spec carries it); CameraError when it is unusable."""
+        try:
+            return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
+                       tuple(float(c) for c in d.get("dist", ())), int(d.get("width", 0)), int(d.get("height", 0)))
+        except CameraError as exc:
+            raise CameraError(f"camera {d}: {exc}") from None
 
 
 def parse_intrinsics(text: str) -> Camera:
@@ -57,9 +79,10 @@ def parse_intrinsics(text: str) -> Camera:
         fx, fy, cx, cy = (float(v) for v in text.split(","))
     except ValueError:
         raise CameraError(f"--intrinsics '{text}': expected four numbers fx,fy,cx,cy") from None
-    if fx <= 0 or fy <= 0:
-        raise CameraError(f"--intrinsics '{text}': focal lengths must be positive")
-    return Camera(fx, fy, cx, cy)
+    try:
+        return Camera(fx, fy, cx, cy)
+    except CameraError as exc:
+        raise CameraError(f"--intrinsics '{text}': {exc}") from None
 
 
 def load_camera(path: str | Path) -> Camera:
@@ -86,9 +109,10 @@ def load_camera(path: str | Path) -> Camera:
     model = doc.get("distortion_model", "plumb_bob")
     if dist and model not in ("plumb_bob", "rational_polynomial"):
         raise CameraError(f"camera file {path}: unsupported distortion_model '{model}'")
-    if k[0] <= 0 or k[4] <= 0:
-        raise CameraError(f"camera file {path}: focal lengths must be positive")
-    return Camera(k[0], k[4], k[2], k[5], dist, width, height)
+    try:
+        return Camera(k[0], k[4], k[2], k[5], dist, width, height)
+    except CameraError as exc:
+        raise CameraError(f"camera file {path}: {exc}") from None
 
 
 def undistort_points(camera: Camera, points: np.ndarray) -> np.ndarray:

@@ -100,7 +100,7 @@ def cmd_detect(args) -> int:
     status = 0
     for path in args.images:
         try:
-            image = read_image(path)
+            image = read_image(path, config.extraction.max_pixels)
             result = detector.detect(image)
         except ImageError as exc:
             print(f"moped: error: {exc}", file=sys.stderr)
