@@ -182,7 +182,8 @@ def dist_line(values: list[str]) -> str:
 
 
 BAD_CAMERAS = {
-    "dist3.yaml": (MATRIX + dist_line(["0.01"] * 3), "distortion_coefficients.data has 3 numbers, OpenCV takes 0, 4, 5, 8, 12 or 14"),
+    "dist3.yaml": (MATRIX + dist_line(["0.01"] * 3),
+                   "distortion_coefficients.data has 3 numbers, OpenCV takes 0, 4, 5, 8, 12 or 14"),
     "dist6.yaml": (MATRIX + dist_line(["0.01"] * 6), "distortion_coefficients.data has 6 numbers"),
     "dist15.yaml": (MATRIX + dist_line(["0.01"] * 15), "distortion_coefficients.data has 15 numbers"),
     "dist-nan.yaml": (MATRIX + dist_line(["0.1", ".nan", "0", "0", "0"]), "distortion_coefficients.data[1] is nan"),
