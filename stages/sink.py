@@ -5,14 +5,14 @@ Each frame is printed once (a frame sent again after a stage restart may come tw
 sink says how far it got (SinkProgress), so that a restarted sink resumes there (``options.resume_next``).
 Results waiting for an earlier frame are held within bounds (``HeldResults``). An end of stream is taken
 only from the source: it must carry the secret the launcher gave both (``options.end_token``) and must not
-contradict the frames already seen; anything else is named in one line and ignored.
+contradict the frames already printed; anything else is named in one line and ignored.
 """
 from __future__ import annotations
 
 import sys
 import time
 
-from common.messages import Detections, EndOfStream, FrameDropped, SinkProgress, encode
+from common.messages import Detections, EndOfStream, FrameDropped, SinkProgress
 from common.pipeline import Detection
 from stages.node import HeldResults, Node, NodeSpec, log, stage_main
 
@@ -27,7 +27,7 @@ def run(spec: NodeSpec) -> None:
     node.subscribe(node.topics.end, EndOfStream)
     node.announce()
     ready = HeldResults()
-    state = {"next": int(spec.options.get("resume_next", 0)), "total": None, "seen": -1}
+    state = {"next": int(spec.options.get("resume_next", 0)), "total": None}
 
     def hold(frame_id: int, item, size: int) -> None:
         refused = ready.add(frame_id, item, size, state["next"])
@@ -35,8 +35,6 @@ def run(spec: NodeSpec) -> None:
             ready.add(frame_id, FrameDropped(frame_id, getattr(item, "name", ""), "sink", refused), 0, state["next"])
         elif refused:
             log(spec.node, f"ignored a result: {refused}")
-            return
-        state["seen"] = max(state["seen"], frame_id)
 
     def on_message(topic: str, msg) -> None:
         start = state["next"]
@@ -44,15 +42,14 @@ def run(spec: NodeSpec) -> None:
             if end_token and msg.token != end_token:
                 log(spec.node, f"ignored an end of stream at {msg.frames} frames: not the source's")
                 return
-            last = max(state["seen"], state["next"] - 1)
-            if msg.frames <= last:
-                log(spec.node, f"ignored an end of stream at {msg.frames} frames: frame {last} exists")
+            if msg.frames < state["next"]:
+                log(spec.node, f"ignored an end of stream at {msg.frames} frames: {state['next']} are printed")
                 return
             state["total"] = msg.frames
             for frame_id in msg.dropped:
                 hold(frame_id, FrameDropped(frame_id, "", "source", "graph busy"), 0)
         elif msg.frame_id >= start:
-            hold(msg.frame_id, msg, len(encode(msg)) if isinstance(msg, Detections) else 256)
+            hold(msg.frame_id, msg, 256 + len(msg.name) + 256 * len(getattr(msg, "objects", ())))  # about its size
         while state["next"] in ready:
             out = ready.pop(state["next"])
             if isinstance(out, Detections):
