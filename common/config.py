@@ -6,6 +6,7 @@ command line (``--set section.key=value``). Unknown sections or keys are rejecte
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -194,9 +195,12 @@ def _coerce(kind: type, value: Any, name: str) -> Any:
     try:
         if kind is bool and isinstance(value, str):
             return value.lower() in ("1", "true", "yes", "on")
-        return kind(value)
+        out = kind(value)
     except (TypeError, ValueError, OverflowError):  # OverflowError: int(inf)
         raise ConfigError(f"configuration key '{name}' expects {kind.__name__}, got {value!r}") from None
+    if kind is float and not math.isfinite(out):
+        raise ConfigError(f"configuration key '{name}' expects a finite number, got {value!r}")
+    return out
 
 
 def read_yaml(path, error: type[Exception], label: str):

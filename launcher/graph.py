@@ -268,7 +268,8 @@ class FrameProgress:
     def replay_to_sink(self, session: zenoh.Session) -> int:
         """Publish again the results the sink has not printed (and the end of stream); how many."""
         with self._lock:
-            pending = [self.unprinted.items[f][0] for f in sorted(self.unprinted.items)] + ([self.end] if self.end else [])
+            pending = [self.unprinted.items[f][0] for f in sorted(self.unprinted.items)]
+            pending += [self.end] if self.end else []
         for key, payload in pending:
             session.put(key, payload)
         return len(pending)

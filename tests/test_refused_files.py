@@ -2,7 +2,6 @@
 (``python -m launcher.cli`` in a subprocess): each ends with exit code != 0 and one line naming the file and
 the fault, never a traceback; a recording whose disk fills stops the graph and keeps what it wrote."""
 import copy
-import os
 import re
 import resource
 import signal
@@ -17,6 +16,7 @@ from mcap.reader import make_reader
 from common.recording import MSGPACK, RAW, RecordingError, RecordingReader
 from launcher.demo import ensure_demo
 from launcher.graph import DEFAULT_DATAFLOW
+from measured import run_measured
 from test_recording import DEMO_CAMERA, SAMPLE, many_demo_frames
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -100,10 +100,6 @@ def _alias_bomb(levels: int = 9) -> str:
     return "[" + ", ".join(lists) + "]"
 
 
-def _limit_memory():
-    resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))  # unfixed, a MemoryError rather than 3 GB and more
-
-
 @pytest.mark.parametrize("which", ["dataflow", "camera"])
 def test_a_yaml_alias_bomb_is_refused_in_one_line_in_bounded_memory(tmp_path, which):
     bomb = tmp_path / f"{which}.yaml"
@@ -116,17 +112,11 @@ def test_a_yaml_alias_bomb_is_refused_in_one_line_in_bounded_memory(tmp_path, wh
                         f"camera_matrix: {{rows: 3, cols: 3, data: {_alias_bomb()}}}\n")
         args = ["launch", "--listen", "tcp/127.0.0.1:0", "--camera", bomb, "--models", ensure_demo().models,
                 "--source", f"mcap:{SAMPLE}"]
-    with open(tmp_path / "out", "w+") as out, open(tmp_path / "err", "w+") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "launcher.cli", *map(str, args)], cwd=ROOT, stdout=out,
-                                stderr=err, preexec_fn=_limit_memory)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        out.seek(0)
-        err.seek(0)
-        done = subprocess.CompletedProcess(args, proc.returncode, out.read(), err.read())
+    code, out, err, peak = run_measured([sys.executable, "-m", "launcher.cli", *args], 2 << 30, 120, ROOT)
+    done = subprocess.CompletedProcess(args, code, out, err)  # unfixed: a MemoryError rather than 3 GB and more
     error = one_error_line(done)
     assert f"{bomb}: not valid YAML (alias *a0 on line " in error and "aliases are not allowed" in error, error
-    assert usage.ru_maxrss < 200 << 10, f"peak {usage.ru_maxrss >> 10} MiB"  # ru_maxrss is in KiB
+    assert peak < 200 << 20, f"peak {peak >> 20} MiB"
 
 
 def test_launch_from_a_recording_with_a_corrupt_middle_chunk_fails_in_one_line_before_any_process_starts(tmp_path):

@@ -2,7 +2,7 @@
 detect`` and ``moped launch`` run in subprocesses (python -m launcher.cli), no mocks.
 
 Each command runs with its address space capped (MEMORY_LIMIT), so that a regression fails here instead of
-filling the machine, and its peak resident memory (os.wait4: the process and the children it waited for,
+filling the machine, and its peak resident memory (tests/measured.py: the process and the children it waited for,
 the graph's stages) is checked where the input was a memory bomb. A refused input gives one line naming it.
 """
 from __future__ import annotations
@@ -10,13 +10,9 @@ from __future__ import annotations
 import math
 import os
 import re
-import resource
 import shutil
 import struct
-import subprocess
 import sys
-import tempfile
-import threading
 import zlib
 from pathlib import Path
 
@@ -26,6 +22,7 @@ import pytest
 
 from common.camera import Camera, CameraError, load_camera, undistort_points
 from launcher.demo import ensure_demo
+from measured import run_measured
 
 ROOT = Path(__file__).resolve().parents[1]
 INTRINSICS = "700,700,320,240"
@@ -37,19 +34,9 @@ MATRIX = "camera_matrix: {rows: 3, cols: 3, data: [700, 0, 320, 0, 700, 240, 0, 
 def moped(*args: str, timeout: float = 120) -> tuple[int, list[str], list[str], int]:
     """``moped ARGS`` run to its end under MEMORY_LIMIT (killed after ``timeout`` s): exit status, stdout
     lines, stderr lines, peak resident bytes of it and the children it waited for."""
-    def limit():
-        resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
-    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "launcher.cli", *args], cwd=ROOT, stdout=out, stderr=err,
-                                stdin=subprocess.DEVNULL, preexec_fn=limit, text=True)
-        timer = threading.Timer(timeout, proc.kill)
-        timer.start()
-        _, status, usage = os.wait4(proc.pid, 0)
-        timer.cancel()
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        out.seek(0)
-        err.seek(0)
-        return proc.returncode, out.read().splitlines(), err.read().splitlines(), usage.ru_maxrss << 10
+    code, out, err, peak = run_measured([sys.executable, "-m", "launcher.cli", *args], MEMORY_LIMIT, timeout,
+                                        ROOT)
+    return code, out.splitlines(), err.splitlines(), peak
 
 
 def bomb_png(path: Path, width: int = 10000, height: int = 10000) -> Path:
