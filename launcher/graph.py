@@ -165,18 +165,11 @@ class Graph:
         return sink
 
     def stop(self, grace: float = 5.0) -> None:
-        """SIGTERM every process, SIGKILL what is left after ``grace`` seconds, close the router."""
-        for proc in self.processes.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        deadline = time.time() + grace
-        for name, proc in self.processes.items():
-            try:
-                proc.wait(max(0.1, deadline - time.time()))
-            except subprocess.TimeoutExpired:
-                log(f"stage {name} did not stop in {grace:.0f} s: killed")
-                proc.kill()
-                proc.wait()
+        """SIGTERM every process, SIGKILL what is left after ``grace`` seconds, close the router. The workers
+        go last, so that no scheduler sees its workers leave and reports frames it is giving up anyway."""
+        workers = [n for n, spec in self.specs.items() if spec.stage in ("coarse", "fine")]
+        self._terminate([n for n in self.processes if n not in workers], grace)
+        self._terminate(workers, grace)
         recording, self.recording = self.recording, None
         try:
             if recording is not None:
@@ -186,6 +179,19 @@ class Graph:
             if self.session is not None:
                 self.session.close()
                 self.session = None
+
+    def _terminate(self, names: list[str], grace: float) -> None:
+        for name in names:
+            if self.processes[name].poll() is None:
+                self.processes[name].send_signal(signal.SIGTERM)
+        deadline = time.time() + grace
+        for name in names:
+            try:
+                self.processes[name].wait(max(0.1, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                log(f"stage {name} did not stop in {grace:.0f} s: killed")
+                self.processes[name].kill()
+                self.processes[name].wait()
 
     def run(self) -> int:
         """Start, wait for the sink to print every frame (or a stop signal), stop. Exit code 0; a recording

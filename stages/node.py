@@ -347,6 +347,8 @@ class WorkerPool:
     def _reassign(self, gone: str, orphaned: list, why: str) -> None:
         for work in orphaned:
             workers = [w for w in self.workers() if w != gone] or self.workers()
+            if not self.node.running:  # the graph is stopping: its workers leave with it
+                return
             if not workers:
                 log(self.node.spec.node, f"frame {work.frame_id}: worker {gone} {why} and no {self.pass_name} "
                                          f"worker is live: {len(work.clusters)} clusters wait")

@@ -87,11 +87,16 @@ def image_files(arg: str) -> list[str]:
 
 
 def frames(spec: str):
-    """(name, encoding, data, shape) of each input frame; images travel as their file's bytes."""
+    """(name, encoding, data, shape) of each input frame; images travel as their file's bytes. An image file
+    that cannot be read any more (gone or changed since the launch checked it) comes as encoding None, its
+    one-line reason as data."""
     kind, arg = parse_source(spec)
     if kind == "images":
         for f in image_files(arg):
-            yield f, IMAGE_SUFFIXES[Path(f).suffix.lower()], read_image_file(f), []
+            try:
+                yield f, IMAGE_SUFFIXES[Path(f).suffix.lower()], read_image_file(f), []
+            except ImageError as exc:
+                yield f, None, str(exc), []
         return
     if kind == "mcap":
         for frame in mcap_frames(arg):
@@ -213,7 +218,9 @@ def read_frames(spec: NodeSpec, mailbox: queue.Queue, live: bool, window: FrameW
             if limit and frame_id >= limit or not window.node.running:
                 break
             now = time.time()
-            if live or not (frame_id < finished_below or frame_id in skip):
+            if encoding is None:  # unreadable: reported dropped in its place, the input goes on
+                window.drop(frame_id, name, data)
+            elif live or not (frame_id < finished_below or frame_id in skip):
                 frame = Frame(frame_id, name, encoding, data, shape, "uint8", {"source": [now, now]})
                 if not live:
                     while window.node.running:
@@ -232,6 +239,8 @@ def read_frames(spec: NodeSpec, mailbox: queue.Queue, live: bool, window: FrameW
             frame_id += 1
             if fps:
                 time.sleep(max(0.0, 1.0 / fps - (time.time() - now)))
+    except SourceError as exc:  # the input failed mid-run (e.g. a recording's chunk): the frames so far stand
+        log(spec.node, f"input ended after {frame_id} frames: {exc}")
     finally:
         mailbox.put(frame_id)  # end of input: how many frame ids were produced
 

@@ -308,3 +308,16 @@ def test_an_absent_router_or_a_nonsense_endpoint_is_one_line_and_a_non_zero_exit
     assert proc.returncode == 3 and proc.stderr.strip().splitlines() == [
         f"moped[extraction]: cannot connect to {closed} within 1 s (is the graph running there? does it need "
         f"--credentials?)"], proc.stderr
+
+
+def test_an_image_file_removed_while_the_graph_runs_is_reported_dropped_by_the_source_and_the_rest_print(tmp_path):
+    demo = ensure_demo()
+    (tmp_path / "in").mkdir()
+    images = repeated(sorted(demo.images.iterdir()), 3, tmp_path / "in")
+    launch = Launch("--models", str(demo.models), *DEMO_CAMERA, "--source", f"images:{tmp_path / 'in'}")
+    first = printed_results(launch, 1)
+    images[-1].unlink()  # checked at launch, gone before the source reads it
+    results = first + launch.results()
+    assert_same(results, in_process(demo.models, demo.camera, images[:-1]))
+    assert any(f"frame {len(images) - 1} ({images[-1]}) dropped by source: {images[-1]}: No such file" in line
+               for line in launch.stderr), "".join(launch.stderr)
