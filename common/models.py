@@ -262,10 +262,13 @@ def snapshot_database(db: ModelDatabase, root: Path | None = None) -> Path:
     folder = (root or cache_dir()) / "databases" / database_hash(db)
     if folder.is_dir():
         return folder
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=folder.parent))
-    for model in db.models:
-        write_native_model(model, staging)
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=folder.parent))
+        for model in db.models:
+            write_native_model(model, staging)
+    except OSError as exc:
+        raise ModelError(f"model database snapshot {folder}: {exc.strerror or exc}") from None
     try:
         staging.rename(folder)
     except OSError:  # another launcher wrote the same snapshot first

@@ -134,7 +134,8 @@ class Graph:
         self._tokens = self.session.liveliness().declare_subscriber(self.topics.all_alive(), self._on_token,
                                                                     history=True)
         info = encode(GraphInfo(self.run_id, self.database, self.model_names), self.run_id, self.database)
-        self._info = self.session.declare_queryable(self.topics.graph, lambda query: query.reply(query.key_expr, info))
+        self._info = self.session.declare_queryable(self.topics.graph,
+                                                    lambda query: query.reply(query.key_expr, info))
         self.progress.follow(self.session)
         login = f" --credentials {self.flow.credentials}" if self.flow.credentials else ""
         log(f"graph listening on {self.endpoint} (run {self.run_id}, database {self.database[:12]}; "
@@ -420,7 +421,7 @@ def cmd_launch(args) -> int:
         graph = Graph(flow, db, camera, overrides, source, args.json, args.frames, args.cv_threads,
                       args.record, args.live_fps)
         return graph.run()
-    except (RuntimeError, RecordingError) as exc:
+    except (RuntimeError, RecordingError, ModelError) as exc:
         fail(str(exc))
 
 

@@ -66,7 +66,7 @@ def session_config(mode: str, listen: list[str] = (), connect: list[str] = (),
     # A client whose session closed reconnects by itself, forever, retrying with connect/retry's period
     # (its subscribers and tokens are declared again, so a worker rejoins as it was). zenoh's default
     # backs off 1 s, 2 s, 4 s; a flat 1 s brings a worker back within a second of its link's return.
-    # (The first connection is unchanged: one try, and a client exits if its router is not there.)
+    # (zenoh tries the first connection once; open_client retries it with back-off.)
     conf.insert_json5("connect/retry", "{period_init_ms: 1000, period_max_ms: 1000, period_increase_factor: 2}")
     if mode == "router":
         # A connection counts as pending until its zenoh handshake completes. zenoh's defaults (100 pending,

@@ -48,6 +48,25 @@ def put(session, key, message, run, database):
     publisher.undeclare()
 
 
+def demo_run(tmp_path, times):
+    """``moped launch`` on the demo's models and its images ``times`` over: (demo, images, launch)."""
+    demo = ensure_demo()
+    (tmp_path / "in").mkdir()
+    images = repeated(sorted(demo.images.iterdir()), times, tmp_path / "in")
+    launch = Launch("--models", str(demo.models), *DEMO_CAMERA, "--source", f"images:{tmp_path / 'in'}")
+    return demo, images, launch
+
+
+def external_graph():
+    """A demo graph fed from outside, once ready, and a client session to it with the graph's GraphInfo:
+    (demo, launch, endpoint, session, graph)."""
+    demo = ensure_demo()
+    launch = Launch("--source", "external", "--models", str(demo.models), *DEMO_CAMERA)
+    endpoint = launch.wait_ready()
+    session, graph = client(endpoint)
+    return demo, launch, endpoint, session, graph
+
+
 def printed_results(launch, count, timeout=120):
     """Wait until the launch's sink has printed ``count`` frames (read from its stdout as they come)."""
     lines, deadline = [], time.time() + timeout
@@ -95,11 +114,8 @@ def test_stages_die_within_a_second_of_their_launcher_killed_mid_frame(tmp_path)
 
 
 def test_a_result_and_a_token_of_another_run_are_ignored_and_only_this_runs_frames_print(tmp_path):
-    demo = ensure_demo()
+    demo, launch, endpoint, session, graph = external_graph()
     images = sorted(demo.images.iterdir())[:3]
-    launch = Launch("--source", "external", "--models", str(demo.models), *DEMO_CAMERA)
-    endpoint = launch.wait_ready()
-    session, graph = client(endpoint)
     try:
         # What an orphan of graph A does once it reconnects: its token, then its old result for frame 0.
         stale_token = session.liveliness().declare_token("moped/alive/a0a0a0a0a0a0a0a0/extraction")
@@ -154,10 +170,7 @@ def test_a_stage_with_another_model_database_refuses_to_join_in_one_line(tmp_pat
 # 3. A forged EndOfStream ends a run early.
 
 def test_forged_ends_of_stream_are_ignored_and_every_frame_is_printed(tmp_path):
-    demo = ensure_demo()
-    (tmp_path / "in").mkdir()
-    images = repeated(sorted(demo.images.iterdir()), 3, tmp_path / "in")
-    launch = Launch("--models", str(demo.models), *DEMO_CAMERA, "--source", f"images:{tmp_path / 'in'}")
+    demo, images, launch = demo_run(tmp_path, 3)
     endpoint = launch.wait_listening()
     first = printed_results(launch, 3)
     session, graph = client(endpoint)
@@ -178,10 +191,7 @@ def test_forged_ends_of_stream_are_ignored_and_every_frame_is_printed(tmp_path):
 # 4. Forged work hangs every worker.
 
 def test_forged_work_is_refused_or_given_up_at_its_deadline_and_every_frame_completes(tmp_path):
-    demo = ensure_demo()
-    (tmp_path / "in").mkdir()
-    images = repeated(sorted(demo.images.iterdir()), 2, tmp_path / "in")
-    launch = Launch("--models", str(demo.models), *DEMO_CAMERA, "--source", f"images:{tmp_path / 'in'}")
+    demo, images, launch = demo_run(tmp_path, 2)
     endpoint = launch.wait_listening()
     first = printed_results(launch, 1)
     session, graph = client(endpoint)
@@ -210,11 +220,8 @@ def test_forged_work_is_refused_or_given_up_at_its_deadline_and_every_frame_comp
 # 5, 11. Small (or huge) messages that exhaust memory.
 
 def test_forged_matches_and_far_future_detections_leave_memory_bounded_and_results_unchanged(tmp_path):
-    demo = ensure_demo()
+    demo, launch, endpoint, session, graph = external_graph()
     images = sorted(demo.images.iterdir())[:2]
-    launch = Launch("--source", "external", "--models", str(demo.models), *DEMO_CAMERA)
-    endpoint = launch.wait_ready()
-    session, graph = client(endpoint)
     pids = {name: stage_pid(endpoint, name) for name in ("clustering", "sink")}
     pids["launcher"] = launch.proc.pid
     clustering_before = rss_mib(pids["clustering"], "VmHWM")
@@ -264,10 +271,7 @@ def test_forged_matches_and_far_future_detections_leave_memory_bounded_and_resul
 # 6, 10, 11. Idle connections, an absent router, a nonsense endpoint.
 
 def test_idle_connections_to_the_router_lock_out_neither_a_restarted_stage_nor_an_attached_worker(tmp_path):
-    demo = ensure_demo()
-    (tmp_path / "in").mkdir()
-    images = repeated(sorted(demo.images.iterdir()), 3, tmp_path / "in")
-    launch = Launch("--models", str(demo.models), *DEMO_CAMERA, "--source", f"images:{tmp_path / 'in'}")
+    demo, images, launch = demo_run(tmp_path, 3)
     endpoint = launch.wait_listening()
     first = printed_results(launch, 2)
     host, port = endpoint.split("/")[1].rsplit(":", 1)
@@ -311,10 +315,7 @@ def test_an_absent_router_or_a_nonsense_endpoint_is_one_line_and_a_non_zero_exit
 
 
 def test_an_image_file_removed_while_the_graph_runs_is_reported_dropped_by_the_source_and_the_rest_print(tmp_path):
-    demo = ensure_demo()
-    (tmp_path / "in").mkdir()
-    images = repeated(sorted(demo.images.iterdir()), 3, tmp_path / "in")
-    launch = Launch("--models", str(demo.models), *DEMO_CAMERA, "--source", f"images:{tmp_path / 'in'}")
+    demo, images, launch = demo_run(tmp_path, 3)
     first = printed_results(launch, 1)
     images[-1].unlink()  # checked at launch, gone before the source reads it
     results = first + launch.results()
