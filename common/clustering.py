@@ -66,10 +66,14 @@ def mean_shift(points: np.ndarray, radius: float, merge_radius: float, max_itera
                               for rows in _blocks(len(modes), len(pts))])
     order = np.lexsort((np.arange(len(modes)), -density))
     ranked = modes[order]
-    centres: list[int] = []
-    for j in range(len(order)):  # densest first; a mode near an accepted centre is merged into it
-        if not centres or np.min(np.sum((ranked[centres] - ranked[j]) ** 2, axis=1)) > merge_radius ** 2:
-            centres.append(j)
+    taken = np.zeros(len(order), bool)
+    centres = []
+    for rows in _blocks(len(ranked), len(ranked)):
+        near = _sq_dists(ranked[rows], ranked) <= merge_radius ** 2
+        for j in range(rows.start, rows.stop):  # densest first; a mode near an accepted centre is merged into it
+            if not taken[j]:
+                centres.append(j)
+                taken |= near[j - rows.start]
     labels = np.empty(len(pts), np.int64)
     for rows in _blocks(len(pts), len(centres)):
         labels[rows] = np.argmin(_sq_dists(pts[rows], ranked[centres]), axis=1)
