@@ -8,7 +8,8 @@ database (``NodeSpec.run``, ``NodeSpec.database``), which is dropped. SIGTERM or
 cleanly; a stage the launcher started dies with it (a parent-death signal), even inside a long handler.
 
 The inbox holds ``queue_size`` frames' worth of messages (a frame brings a stage up to
-``INBOX_MESSAGES_PER_FRAME`` messages: matches, a plan, one result per worker): with ``backpressure`` a full
+``INBOX_MESSAGES_PER_FRAME`` messages: matches, a plan, one result per worker), and at most
+``INBOX_MAX_BYTES`` of them: with ``backpressure`` a full
 inbox blocks zenoh's delivery and so the publisher (publishers block rather than drop); with
 ``drop-oldest`` the oldest waiting message is dropped and counted. The source's window of frames in flight
 bounds what the whole graph holds.
@@ -18,7 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import queue
+import collections
 import re
 import signal
 import sys
@@ -39,6 +40,7 @@ from common.topics import Topics
 
 
 INBOX_MESSAGES_PER_FRAME = 16
+INBOX_MAX_BYTES = 256 << 20  # what an inbox holds at most (a flood of large messages waits in zenoh instead)
 
 
 ROUTER_ACCEPT_PENDING, ROUTER_ACCEPT_TIMEOUT_MS = 512, 2000
@@ -184,6 +186,48 @@ class NodeSpec:
         return Camera.from_dict(self.camera)
 
 
+class Inbox:
+    """A stage's queue of undecoded messages, bounded by count and by bytes (one message larger than the
+    byte bound still fits an empty inbox). Full, ``put`` blocks (``backpressure``: zenoh's delivery and so
+    the publisher wait) or drops the oldest messages, counted (``drop-oldest``)."""
+
+    def __init__(self, max_items: int, max_bytes: int, policy: str, stopped: threading.Event):
+        self.max_items, self.max_bytes, self.policy, self._stopped = max_items, max_bytes, policy, stopped
+        self._items: collections.deque = collections.deque()
+        self._bytes = 0
+        self._cv = threading.Condition()
+        self.dropped = 0
+
+    def _full(self, size: int) -> bool:
+        return bool(self._items) and (len(self._items) >= self.max_items or self._bytes + size > self.max_bytes)
+
+    def put(self, item, size: int) -> None:
+        with self._cv:
+            while self._full(size):
+                if self.policy == "drop-oldest":
+                    self._bytes -= self._items.popleft()[1]
+                    self.dropped += 1
+                elif self._stopped.is_set():
+                    return
+                else:
+                    self._cv.wait(0.2)
+            self._items.append((item, size))
+            self._bytes += size
+            self._cv.notify_all()
+
+    def get(self, timeout: float):
+        """The oldest message, or None after ``timeout`` seconds without one."""
+        with self._cv:
+            if not self._items:
+                self._cv.wait(timeout)
+            if not self._items:
+                return None
+            item, size = self._items.popleft()
+            self._bytes -= size
+            self._cv.notify_all()
+            return item
+
+
 class Node:
     """One stage process's connection to the graph."""
 
@@ -195,13 +239,13 @@ class Node:
             info = graph_info(self.session, spec.prefix)
             spec.run, spec.database = info.run_id, info.database_hash
         self.topics = Topics(spec.prefix, spec.run)
-        self.inbox: queue.Queue = queue.Queue(maxsize=max(1, spec.queue_size) * INBOX_MESSAGES_PER_FRAME)
-        self.dropped = 0
+        self._stop = threading.Event()
+        self.inbox = Inbox(max(1, spec.queue_size) * INBOX_MESSAGES_PER_FRAME, INBOX_MAX_BYTES, spec.queue_policy,
+                           self._stop)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._publish_lock = threading.Lock()
         self._subscribers: list = []
         self._tokens: list = []
-        self._stop = threading.Event()
         self._parent = os.getppid()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: self._stop.set())
@@ -209,25 +253,8 @@ class Node:
     def subscribe(self, key: str, expect: type | None = None) -> None:
         """Deliver messages on ``key`` (a key expression) to the loop, decoded as ``expect``."""
         def on_sample(sample: zenoh.Sample) -> None:
-            item = (str(sample.key_expr), sample.payload.to_bytes(), expect)
-            if self.spec.queue_policy == "drop-oldest":
-                while True:
-                    try:
-                        self.inbox.put_nowait(item)
-                        return
-                    except queue.Full:
-                        try:
-                            self.inbox.get_nowait()
-                            self.dropped += 1
-                        except queue.Empty:
-                            pass
-            else:
-                while not self._stop.is_set():
-                    try:
-                        self.inbox.put(item, timeout=0.2)
-                        return
-                    except queue.Full:
-                        continue
+            data = sample.payload.to_bytes()
+            self.inbox.put((str(sample.key_expr), data, expect), len(data))
         self._subscribers.append(self.session.declare_subscriber(key, on_sample))
 
     def announce(self, key: str | None = None) -> None:
@@ -258,10 +285,10 @@ class Node:
         """Call ``handler(topic, message)`` for each message until stopped; then close the session."""
         try:
             while self.running:
-                try:
-                    topic, data, expect = self.inbox.get(timeout=0.2)
-                except queue.Empty:
+                item = self.inbox.get(timeout=0.2)
+                if item is None:
                     continue
+                topic, data, expect = item
                 message = None
                 try:
                     message = self.decode(data, topic, expect)
@@ -279,8 +306,8 @@ class Node:
             self.close()
 
     def close(self) -> None:
-        if self.dropped:
-            log(self.spec.node, f"dropped {self.dropped} queued messages (queue_policy drop-oldest)")
+        if self.inbox.dropped:
+            log(self.spec.node, f"dropped {self.inbox.dropped} queued messages (queue_policy drop-oldest)")
         for token in self._tokens:
             token.undeclare()
         self._tokens.clear()

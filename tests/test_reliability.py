@@ -15,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -24,7 +25,7 @@ import zenoh
 
 from common.messages import (ClusterData, DetectionData, Detections, EndOfStream, Frame, MatchesMsg, Work, encode)
 from launcher.demo import ensure_demo
-from stages.node import graph_info, session_config
+from stages.node import Inbox, graph_info, session_config
 from test_faults import repeated, stage_pid
 from test_graph import ROOT, Launch, assert_same, graph_processes, in_process
 
@@ -322,3 +323,23 @@ def test_an_image_file_removed_while_the_graph_runs_is_reported_dropped_by_the_s
     assert_same(results, in_process(demo.models, demo.camera, images[:-1]))
     assert any(f"frame {len(images) - 1} ({images[-1]}) dropped by source: {images[-1]}: No such file" in line
                for line in launch.stderr), "".join(launch.stderr)
+
+
+def test_an_inbox_holds_at_most_its_bytes_dropping_the_oldest_or_making_the_sender_wait():
+    stopped = threading.Event()
+    box = Inbox(max_items=100, max_bytes=1000, policy="drop-oldest", stopped=stopped)
+    for i in range(5):
+        box.put(i, 400)
+    assert box.dropped == 3 and [box.get(0.01), box.get(0.01), box.get(0.01)] == [3, 4, None]
+    box.put("huge", 5000)  # one message over the bound still fits an empty inbox
+    assert box.get(0.01) == "huge"
+    box = Inbox(max_items=100, max_bytes=1000, policy="backpressure", stopped=stopped)
+    box.put(0, 400)
+    box.put(1, 400)
+    sender = threading.Thread(target=box.put, args=(2, 400))
+    sender.start()
+    sender.join(0.3)
+    assert sender.is_alive()  # waits for room
+    assert box.get(0.01) == 0
+    sender.join(5)
+    assert not sender.is_alive() and [box.get(0.01), box.get(0.01)] == [1, 2] and box.dropped == 0
