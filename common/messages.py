@@ -9,7 +9,8 @@ points as float32, poses as float64: decoding gives back bit-identical arrays); 
 raw pixels with shape and dtype. No pickle: only maps, lists, numbers, strings and bytes are decoded, and
 ``decode`` raises ``MessageError`` with one line naming the topic and the fault for anything else.
 Every message carries its ``frame_id`` and ``stamps``: per stage, the wall-clock times it took the frame
-in and sent it on.
+in and sent it on; the messages that carry a frame down the pipeline also carry ``by``: per stage, the id of
+the process that ran it (a list of worker ids for a RANSAC/LM pass).
 """
 from __future__ import annotations
 
@@ -56,6 +57,7 @@ class FeaturesMsg:
     descriptors: np.ndarray
     timings_ms: dict = field(default_factory=dict)
     stamps: dict = field(default_factory=dict)
+    by: dict = field(default_factory=dict)  # stage -> the process (or, for a worker pass, the list) that ran it
 
 
 @dataclass
@@ -69,6 +71,7 @@ class MatchesMsg:
     xyz: np.ndarray
     timings_ms: dict = field(default_factory=dict)
     stamps: dict = field(default_factory=dict)
+    by: dict = field(default_factory=dict)  # stage -> the process (or, for a worker pass, the list) that ran it
 
 
 @dataclass
@@ -82,6 +85,7 @@ class Plan:
     timings_ms: dict = field(default_factory=dict)
     stamps: dict = field(default_factory=dict)
     sent_at: float = 0.0
+    by: dict = field(default_factory=dict)  # stage -> the process (or, for a worker pass, the list) that ran it
 
 
 @dataclass
@@ -148,6 +152,7 @@ class Detections:
     objects: list  # of DetectionData
     timings_ms: dict = field(default_factory=dict)
     stamps: dict = field(default_factory=dict)
+    by: dict = field(default_factory=dict)  # stage -> the process (or, for a worker pass, the list) that ran it
 
 
 @dataclass

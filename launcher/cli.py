@@ -74,12 +74,13 @@ def load_models_or_fail(path: str):
 
 
 def format_result(image: str, objects: list[Detection], timings_ms: dict, latency_ms: float,
-                  as_json: bool) -> str:
-    """One image's result: the original MOPED's text form, or exactly one JSON line."""
+                  as_json: bool, by: dict | None = None) -> str:
+    """One image's result: the original MOPED's text form, or exactly one JSON line (with ``by``, which
+    process ran each stage, when the graph made it)."""
     if as_json:
-        return json.dumps({"image": image, "objects": [o.to_json() for o in objects],
-                           "latency_ms": round(latency_ms, 3),
-                           "timings_ms": {k: round(v, 3) for k, v in timings_ms.items()}})
+        line = {"image": image, "objects": [o.to_json() for o in objects], "latency_ms": round(latency_ms, 3),
+                "timings_ms": {k: round(v, 3) for k, v in timings_ms.items()}}
+        return json.dumps(line if by is None else {**line, "by": by})
     lines = [f"{image}: Found {len(objects)} objects"]
     for o in objects:
         t, q = o.tvec, o.quaternion

@@ -19,7 +19,8 @@ def run(spec: NodeSpec) -> None:
         clusters = cluster_matches(matches_from(msg), config.clustering)
         ms = (time.perf_counter() - t0) * 1000
         pool.dispatch(msg.frame_id, clusters, camera.K, dataclasses.asdict(config.coarse), config.seed, 0,
-                      {**msg.timings_ms, "cluster": ms}, stamp(msg.stamps, "cluster", start))
+                      {**msg.timings_ms, "cluster": ms}, stamp(msg.stamps, "cluster", start),
+                      {**msg.by, "clustering": spec.node})
 
     node.run(on_matches)
 

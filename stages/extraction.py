@@ -45,7 +45,7 @@ def run(spec: NodeSpec) -> None:
         ms = (time.perf_counter() - t0) * 1000
         node.put(node.topics.features(frame.frame_id % matchers),
                  FeaturesMsg(frame.frame_id, frame.name, features.xy, features.descriptors, {"extract": ms},
-                             stamp(frame.stamps, "extract", start)))
+                             stamp(frame.stamps, "extract", start), {"extraction": spec.node}))
 
     node.run(on_frame)
 

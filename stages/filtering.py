@@ -29,7 +29,8 @@ def run(spec: NodeSpec) -> None:
         node.put(node.topics.detections, Detections(
             msg.frame_id, state["matches"].name,
             [DetectionData(o.model, o.rvec, o.tvec, o.score, o.inliers) for o in objects],
-            {**plan.timings_ms, "fine": fine_ms, "filter": ms}, stamp(plan.stamps, "filter", start)))
+            {**plan.timings_ms, "fine": fine_ms, "filter": ms}, stamp(plan.stamps, "filter", start),
+            {**plan.by, "fine": collector.workers(state), "filtering": spec.node}))
 
     node.run(on_message)
 

@@ -21,7 +21,8 @@ def run(spec: NodeSpec) -> None:
         m = match_features(Features(msg.xy, msg.descriptors), index)
         ms = (time.perf_counter() - t0) * 1000
         node.put(node.topics.matches, MatchesMsg(msg.frame_id, msg.name, m.query, m.row, m.model, m.xy, m.xyz,
-                                                 {**msg.timings_ms, "match": ms}, stamp(msg.stamps, "match", start)))
+                                                 {**msg.timings_ms, "match": ms}, stamp(msg.stamps, "match", start),
+                                                 {**msg.by, "matching": spec.node}))
 
     node.run(on_features)
 

@@ -23,7 +23,8 @@ def run(spec: NodeSpec) -> None:
         merged = merge_clusters(matches_from(state["matches"]), collector.hypotheses(state), camera.K, config.merge)
         ms = (time.perf_counter() - t0) * 1000
         pool.dispatch(msg.frame_id, merged, camera.K, dataclasses.asdict(config.fine), config.seed, 1,
-                      {**plan.timings_ms, "coarse": coarse_ms, "merge": ms}, stamp(plan.stamps, "merge", start))
+                      {**plan.timings_ms, "coarse": coarse_ms, "merge": ms}, stamp(plan.stamps, "merge", start),
+                      {**plan.by, "coarse": collector.workers(state), "merging": spec.node})
 
     node.run(on_message)
 

@@ -404,7 +404,7 @@ class WorkerPool:
             time.sleep(0.05)
 
     def dispatch(self, frame_id: int, clusters: list, K, ransac: dict, seed: int, pass_index: int,
-                 timings_ms: dict, stamps: dict) -> None:
+                 timings_ms: dict, stamps: dict, by: dict) -> None:
         """Publish the frame's plan (so the collector knows what to wait for), then each worker's work."""
         workers = self.workers() if clusters else []
         if clusters and not workers:
@@ -412,7 +412,7 @@ class WorkerPool:
         assignment = assign_clusters([c.size for c in clusters], workers) if clusters else {}
         plan = Plan(frame_id, self.pass_name, [c.id for c in clusters], [c.size for c in clusters],
                     {w: [clusters[i].id for i in idx] for w, idx in assignment.items()}, timings_ms, stamps,
-                    sent_at=time.time())
+                    sent_at=time.time(), by=by)
         self.node.put(self.node.topics.plan(self.pass_name), plan)
         for worker, idx in assignment.items():
             if idx:
@@ -515,15 +515,21 @@ class PassCollector:
         if stale:
             log(self.node.spec.node, f"forgot {len(stale)} incomplete frames after {self.STALE_S:g} s: "
                                      f"{', '.join(map(str, stale[:10]))}")
-        state = self.frames.setdefault(message.frame_id, {"results": {}, "since": now})
+        state = self.frames.setdefault(message.frame_id, {"results": {}, "by": {}, "since": now})
         if kind == "results":
             for cid, hyps in zip(message.cluster_ids, message.results):
                 state["results"][cid] = hyps
+                state["by"][cid] = message.worker
         else:
             state[kind] = message
         if "matches" in state and "plan" in state and set(state["plan"].cluster_ids) <= set(state["results"]):
             return self.frames.pop(message.frame_id)
         return None
+
+    @staticmethod
+    def workers(state: dict) -> list:
+        """The workers whose results the frame used (for ``by``), sorted."""
+        return sorted({state["by"][cid] for cid in state["plan"].cluster_ids})
 
     @staticmethod
     def hypotheses(state: dict) -> list:

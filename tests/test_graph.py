@@ -111,13 +111,19 @@ def assert_same(graph_results, reference):
             assert g["inliers"] == w.inliers and abs(g["score"] - w.score) < 1e-6
 
 
-def test_default_launch_runs_the_embedded_demo_like_the_in_process_pipeline():
+def test_default_launch_runs_the_embedded_demo_like_the_in_process_pipeline_and_names_who_ran_each_stage():
     demo = ensure_demo()
     results = Launch().results()
     frames = sorted(demo.images.iterdir())
     assert [r["image"] for r in results] == [str(p) for p in frames]
     assert all(len(r["objects"]) == 3 for r in results)
     assert_same(results, in_process(demo.models, demo.camera, frames))
+    # Which process ran each stage: the shipped graph's nodes, two coarse workers sharing the clusters.
+    assert all({k: v for k, v in r["by"].items() if k not in ("coarse", "fine")} == {
+        "extraction": "extraction", "matching": "matching", "clustering": "clustering", "merging": "merging",
+        "filtering": "filtering"} for r in results)
+    assert {w for r in results for w in r["by"]["coarse"]} == {"coarse.0", "coarse.1"}
+    assert all(r["by"]["fine"] == ["fine"] for r in results)
 
 
 @needs_real_data
@@ -145,6 +151,7 @@ def test_real_frames_through_the_graph_equal_in_process_with_an_attached_worker_
     worker.wait(10)
     assert_same(results, in_process(MODELS, load_camera(CAMERA), images, seed=3))
     assert "attached" in seen_workers and {"coarse.0", "coarse.1"} & seen_workers
+    assert any("attached" in r["by"]["coarse"] + r["by"]["fine"] for r in results)  # the result lines say so
     garbage = [line for line in launch.stderr if "topic moped/matches" in line]
     assert garbage and all("not msgpack" in line or "not a message" in line for line in garbage)
 
