@@ -21,15 +21,17 @@ Distances are squared Euclidean between unit descriptors; a match passes when d1
 from __future__ import annotations
 
 import hashlib
+import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from .config import MatchingConfig
 from .features import Features
-from .models import ModelDatabase, normalized_descriptors
+from .models import ModelDatabase, cache_dir, normalized_descriptors
 
 _FLANN_KDTREE = 1
 _TREE_SEED = 20100503  # any constant: trees depend on the database alone
@@ -139,24 +141,71 @@ def _database_rows(db: ModelDatabase) -> np.ndarray:
 def _hnsw_graph(rows: np.ndarray, m: int, ef_build: int) -> "faiss.IndexHNSWSQ":
     """The HNSW graph (faiss, ``m`` links per node) over float32 rows of integer descriptors, stored as
     bytes (``QT_8bit_direct``: exact for 0..255, a quarter of the memory traffic of floats). Built on one
-    thread so that it is the same in every process, once per process for the same rows (~1 s at 20k
-    features); the last few are kept."""
+    thread, so that it is the same in every process, and cached on disk by the rows' content (``_index_file``:
+    a process or restart that finds it pays a file read, not the ~1 s per 20k features of building it); the
+    last few are kept in memory too."""
     import faiss  # here, not at the top: a stage that only imports Matches need not load faiss (+18 MiB)
-    key = (hashlib.sha1(np.ascontiguousarray(rows).data).digest(), rows.shape, m, ef_build)
+    digest = hashlib.sha1(np.ascontiguousarray(rows).data).hexdigest()
+    key = (digest, rows.shape, m, ef_build)
     if key not in _GRAPHS:
-        threads = faiss.omp_get_max_threads()
-        faiss.omp_set_num_threads(1)
-        try:
-            graph = faiss.IndexHNSWSQ(rows.shape[1], faiss.ScalarQuantizer.QT_8bit_direct, m)
-            graph.hnsw.efConstruction = ef_build
-            graph.train(rows)
-            graph.add(rows)
-        finally:
-            faiss.omp_set_num_threads(threads)
+        path = _index_file(digest, rows.shape, m, ef_build)
+        graph = _read_index(path, rows.shape)
+        if graph is None:
+            threads = faiss.omp_get_max_threads()
+            faiss.omp_set_num_threads(1)
+            try:
+                graph = faiss.IndexHNSWSQ(rows.shape[1], faiss.ScalarQuantizer.QT_8bit_direct, m)
+                graph.hnsw.efConstruction = ef_build
+                graph.train(rows)
+                graph.add(rows)
+            finally:
+                faiss.omp_set_num_threads(threads)
+            _write_index(graph, path)
         if len(_GRAPHS) >= 4:
             _GRAPHS.pop(next(iter(_GRAPHS)))
         _GRAPHS[key] = graph
     return _GRAPHS[key]
+
+
+def _index_file(digest: str, shape: tuple, m: int, ef_build: int) -> Path:
+    """Where the HNSW graph of these rows is cached: the user's cache, keyed by the rows' hash, the graph's
+    parameters and faiss's version (whose file format it is)."""
+    import faiss
+    return cache_dir() / "indexes" / f"hnsw-{digest}-{shape[0]}x{shape[1]}-m{m}-ef{ef_build}-faiss{faiss.__version__}"
+
+
+def _read_index(path: Path, shape: tuple):
+    """The cached graph at ``path``, or None when there is none or it is unreadable or of other rows (it is
+    then built again and the file replaced)."""
+    import faiss
+    if not path.is_file():
+        return None
+    try:
+        graph = faiss.read_index(str(path), faiss.IO_FLAG_MMAP_IFC)  # memory-mapped: read as it is searched
+        os.utime(path)  # recently used: kept when the cache is trimmed
+    except (RuntimeError, OSError):
+        return None
+    return graph if (graph.ntotal, graph.d) == tuple(shape) else None
+
+
+def _write_index(graph, path: Path) -> None:
+    """Cache ``graph`` at ``path`` (written beside it, then renamed: readers never see half a file), keeping
+    the ``CACHED_INDEXES`` most recently used. A cache that cannot be written costs the next process a
+    rebuild, nothing else."""
+    import faiss
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(f".{path.name}.{os.getpid()}")
+        faiss.write_index(graph, str(partial))
+        os.replace(partial, path)
+        cached = sorted(path.parent.glob("hnsw-*"), key=lambda p: p.stat().st_mtime, reverse=True)
+        for old in cached[CACHED_INDEXES:]:
+            old.unlink(missing_ok=True)
+    except (OSError, RuntimeError):
+        pass
+
+
+CACHED_INDEXES = 16
 
 
 def _ratio_pass(d1: np.ndarray, d2: np.ndarray, ratio: float) -> np.ndarray:

@@ -77,3 +77,12 @@ def test_every_benchmark_runs_end_to_end_and_writes_its_report(tmp_path, capsys)
         assert f"]({name})" in text
     saved = json.loads((tmp_path / "results.json").read_text())
     assert set(saved["results"]) == set(BENCHMARKS) and saved["machine"]["cores"] >= 1
+
+
+def test_startup_benchmark_times_a_cold_then_a_warm_matching_process_and_writes_its_report(tmp_path):
+    from bench.bench_startup import measure, write_report
+    result = measure([3], repeats=1)
+    assert [(r["models"], r["repeat"]) for r in result["rows"]] == [(3, 0)]
+    assert all(r["cold_s"] > 0 and r["warm_s"] > 0 and r["features"] > 0 for r in result["rows"])
+    text = write_report(result, tmp_path).read_text()
+    assert "| 3 |" in text and (tmp_path / "startup.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

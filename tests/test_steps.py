@@ -6,7 +6,7 @@ from common.builders import build_planar_model
 from common.camera import Camera, parse_intrinsics, undistort_points, load_camera, CameraError
 from common.clustering import mean_shift, cluster_matches
 from common.config import DetectorConfig, ConfigError, MatchingConfig
-from common.features import Features
+from common.features import Features, extract_features
 from common.geometry import (matrix_to_quaternion, quaternion_to_matrix, rotation_angle_deg, rvec_to_matrix,
                              project_points)
 from common.matching import MatchIndex, Matches, match_features
@@ -279,3 +279,30 @@ def test_thread_count_does_not_change_the_poses(cards):
     for a, b in zip(runs[0].objects, runs[1].objects):
         np.testing.assert_array_equal(a.tvec, b.tvec)
         np.testing.assert_array_equal(a.rvec, b.rvec)
+
+
+def test_the_search_index_is_cached_by_content_and_a_cached_or_rebuilt_one_matches_identically(cards, tmp_path,
+                                                                                               monkeypatch):
+    import faiss
+    import common.matching as matching
+    textures, db = cards
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    image = render_scene(CAMERA.K, (640, 480), [CardPlacement(textures[1], 0.2, np.array([0.2, -0.1, 0.1]),
+                                                              np.array([0.0, 0.0, 0.6]))], seed=3)
+    features = extract_features(image)
+
+    def fresh_matches():
+        monkeypatch.setattr(matching, "_GRAPHS", {})  # as a new process: nothing in memory
+        m = match_features(features, MatchIndex(db, MatchingConfig()))
+        return m.query, m.row
+    built = fresh_matches()
+    cached = list((tmp_path / "moped-flow" / "indexes").glob("hnsw-*"))
+    assert len(cached) == 1 and len(built[0]) > 50
+    with monkeypatch.context() as patch:
+        patch.setattr(faiss, "IndexHNSWSQ", lambda *a: pytest.fail("built again although cached"))
+        loaded = fresh_matches()
+    assert all(np.array_equal(a, b) for a, b in zip(built, loaded))
+    cached[0].write_bytes(b"not an index")  # a damaged cache is built again and replaced
+    rebuilt = fresh_matches()
+    assert all(np.array_equal(a, b) for a, b in zip(built, rebuilt))
+    assert cached[0].stat().st_size > 1000
