@@ -35,7 +35,7 @@ from common.messages import (Detections, EndOfStream, FrameDropped, GraphInfo, M
 from common.models import ModelDatabase, database_hash, snapshot_database
 from common.topics import Topics
 from launcher.dataflow import Dataflow, DataflowError, load_dataflow
-from stages.node import ConnectError, HeldResults, NodeSpec, session_config
+from stages.node import ConnectError, HeldResults, NodeSpec, open_client, session_config
 from stages.source import EXTERNAL
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,7 +66,7 @@ class Graph:
 
     def __init__(self, flow: Dataflow, db: ModelDatabase, camera: Camera, config: dict, source: str,
                  as_json: bool = False, frames: int = 0, cv_threads: int = 1, record: str | None = None,
-                 live_fps: float = 0.0):
+                 live_fps: float = 0.0, connect: str | None = None):
         # One run id per launch, one database per run: every stage loads the launcher's snapshot of it and
         # every message names both, so neither a process of another graph nor a changed models folder can
         # slip into this run's results.
@@ -77,7 +77,9 @@ class Graph:
         self.flow, self.camera, self.config = flow, camera, config
         self.source, self.as_json, self.frames, self.cv_threads = source, as_json, frames, cv_threads
         self.record, self.recording, self.live_fps = record, None, live_fps
-        self.endpoint = free_endpoint(flow.listen)
+        # The graph's router: its own, listening (``zenoh.listen``), or one already running that it joins.
+        self.connect = connect
+        self.endpoint = connect or free_endpoint(flow.listen)
         self.topics = Topics(flow.prefix, self.run_id)
         self.processes: dict[str, subprocess.Popen] = {}
         self.specs: dict[str, NodeSpec] = {}
@@ -124,13 +126,20 @@ class Graph:
             time.sleep(0.05)
 
     def start(self) -> subprocess.Popen:
-        """Open the router, start every stage, wait for them, start the source; returns the sink process."""
-        try:
-            self.session = zenoh.open(session_config("router", listen=[self.endpoint],
-                                                     credentials=self.flow.credentials))
-        except zenoh.ZError as exc:
-            raise RuntimeError(f"cannot listen on {self.endpoint}: {str(exc).split(' at ')[0]} "
-                               f"(another graph running? use --listen tcp/127.0.0.1:0)") from None
+        """Open the router (or join the one at ``connect``), start every stage, wait for them, start the
+        source; returns the sink process."""
+        if self.connect:
+            try:
+                self.session = open_client(self.connect, self.flow.credentials)
+            except ConnectError as exc:
+                raise RuntimeError(str(exc)) from None
+        else:
+            try:
+                self.session = zenoh.open(session_config("router", listen=[self.endpoint],
+                                                         credentials=self.flow.credentials))
+            except zenoh.ZError as exc:
+                raise RuntimeError(f"cannot listen on {self.endpoint}: {str(exc).split(' at ')[0]} "
+                                   f"(another graph running? use --listen tcp/127.0.0.1:0)") from None
         self._tokens = self.session.liveliness().declare_subscriber(self.topics.all_alive(), self._on_token,
                                                                     history=True)
         info = encode(GraphInfo(self.run_id, self.database, self.model_names), self.run_id, self.database)
@@ -138,7 +147,8 @@ class Graph:
                                                     lambda query: query.reply(query.key_expr, info))
         self.progress.follow(self.session)
         login = f" --credentials {self.flow.credentials}" if self.flow.credentials else ""
-        log(f"graph listening on {self.endpoint} (run {self.run_id}, database {self.database[:12]}; "
+        joined = "joined the router at" if self.connect else "listening on"
+        log(f"graph {joined} {self.endpoint} (run {self.run_id}, database {self.database[:12]}; "
             f"attach workers with: moped worker --connect {self.endpoint}{login})")
         if self.record:
             from launcher.recording import models_by_name, start_recording
@@ -419,7 +429,7 @@ def cmd_launch(args) -> int:
     from common.recording import RecordingError
     try:
         graph = Graph(flow, db, camera, overrides, source, args.json, args.frames, args.cv_threads,
-                      args.record, args.live_fps)
+                      args.record, args.live_fps, args.connect)
         return graph.run()
     except (RuntimeError, RecordingError, ModelError) as exc:
         fail(str(exc))
@@ -456,7 +466,10 @@ def add_commands(sub) -> None:
     p.add_argument("--live-fps", type=float, default=0.0, metavar="FPS",
                    help="treat the source as a live camera at FPS frames per second: when the graph is busy "
                         "the newest frame wins and older ones are reported dropped")
-    p.add_argument("--listen", help="the router's endpoint, overriding dataflow.yaml (e.g. tcp/127.0.0.1:0)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--listen", help="the router's endpoint, overriding dataflow.yaml (e.g. tcp/127.0.0.1:0)")
+    where.add_argument("--connect", metavar="EP", help="join the zenoh router already running at EP (another "
+                       "robot's, another graph's) instead of opening one; give each graph there its own prefix")
     p.add_argument("--credentials", metavar="FILE", help="user:password lines: only these users may join "
                    "(overrides zenoh.credentials of dataflow.yaml; see README, Access)")
     p.add_argument("--cv-threads", type=int, default=1,

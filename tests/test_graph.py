@@ -5,6 +5,7 @@ worker attached at run time, survive garbage on a topic, and leave no process be
 """
 import json
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -12,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 import zenoh
 
 from common.camera import load_camera
@@ -183,3 +185,30 @@ def test_ctrl_c_stops_every_process_and_exits_zero():
     assert launch.proc.returncode == 0
     time.sleep(0.5)
     assert graph_processes(endpoint) == []
+
+
+def test_two_graphs_join_one_running_router_under_their_own_prefixes_and_each_equals_in_process(tmp_path):
+    demo = ensure_demo()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    router = zenoh.open(session_config("router", listen=[endpoint]))  # another robot's router, say
+    doc = yaml.safe_load((ROOT / "dataflow.yaml").read_text())
+    doc.setdefault("zenoh", {})["prefix"] = "other/"
+    (tmp_path / "other.yaml").write_text(yaml.safe_dump(doc))
+    frames = sorted(demo.images.iterdir())
+    try:
+        runs = [subprocess.Popen([sys.executable, "-m", "launcher.cli", "launch", *flow, "--connect", endpoint,
+                                  "--json", "--models", str(demo.models), "--intrinsics", "700,700,320,240",
+                                  "--source", f"images:{demo.images}"], cwd=ROOT, stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True)
+                for flow in ([], [str(tmp_path / "other.yaml")])]
+        outputs = [run.communicate(timeout=300) for run in runs]
+    finally:
+        router.close()
+    reference = in_process(demo.models, demo.camera, frames)
+    for run, (out, err) in zip(runs, outputs):
+        assert run.returncode == 0, err
+        assert f"graph joined the router at {endpoint}" in err
+        assert "another graph" not in err, err  # the prefixes keep the two graphs' messages apart
+        assert_same([json.loads(line) for line in out.splitlines()], reference)
