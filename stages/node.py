@@ -235,7 +235,8 @@ class Node:
         self.spec = spec
         self.session = open_client(spec.endpoint, spec.credentials or None,
                                    float(spec.options.get("connect_wait_s", CONNECT_WAIT_S)))
-        if not spec.run:  # started outside the launcher (moped worker): join the graph that is running
+        joined = not spec.run
+        if joined:  # started outside the launcher (moped worker): join the graph that is running
             info = graph_info(self.session, spec.prefix)
             spec.run, spec.database = info.run_id, info.database_hash
         self.topics = Topics(spec.prefix, spec.run)
@@ -245,10 +246,37 @@ class Node:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._publish_lock = threading.Lock()
         self._subscribers: list = []
-        self._tokens: list = []
+        self._tokens: list = []  # (key, token)
         self._parent = os.getppid()
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: self._stop.set())
+        if joined:
+            threading.Thread(target=self._follow_graph, daemon=True).start()
+
+    FOLLOW_S = 2.0
+
+    def _follow_graph(self) -> None:
+        """A process that joined from outside follows the graph at its endpoint: when another graph (a new
+        run, its launcher started again) answers there, it joins that one, in one line, instead of serving
+        a run that has ended."""
+        while self.running:
+            time.sleep(self.FOLLOW_S)
+            try:
+                info = graph_info(self.session, self.spec.prefix, wait_s=1.0)
+            except ConnectError:
+                continue  # no graph there now (between two runs, or the link is down)
+            if info.run_id != self.spec.run:
+                self._rejoin(info)
+
+    def _rejoin(self, info) -> None:
+        old = self.topics.alive("")
+        self.spec.run, self.spec.database = info.run_id, info.database_hash
+        self.topics = Topics(self.spec.prefix, info.run_id)
+        tokens, self._tokens = self._tokens, []
+        for key, token in tokens:
+            token.undeclare()
+            self.announce(key.replace(old, self.topics.alive(""), 1))
+        log(self.spec.node, f"the graph at {self.spec.endpoint} is a new run ({info.run_id}): joined it")
 
     def subscribe(self, key: str, expect: type | None = None) -> None:
         """Deliver messages on ``key`` (a key expression) to the loop, decoded as ``expect``."""
@@ -259,7 +287,8 @@ class Node:
 
     def announce(self, key: str | None = None) -> None:
         """Declare a liveliness token (the node's own by default): the launcher and schedulers watch them."""
-        self._tokens.append(self.session.liveliness().declare_token(key or self.topics.alive(self.spec.node)))
+        key = key or self.topics.alive(self.spec.node)
+        self._tokens.append((key, self.session.liveliness().declare_token(key)))
 
     def put(self, key: str, message) -> None:
         """Publish ``message`` on ``key`` (from any thread), blocking rather than dropping when congested."""
@@ -308,7 +337,7 @@ class Node:
     def close(self) -> None:
         if self.inbox.dropped:
             log(self.spec.node, f"dropped {self.inbox.dropped} queued messages (queue_policy drop-oldest)")
-        for token in self._tokens:
+        for _, token in self._tokens:
             token.undeclare()
         self._tokens.clear()
         self.session.close()

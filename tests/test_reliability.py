@@ -27,7 +27,7 @@ from common.messages import (ClusterData, DetectionData, Detections, EndOfStream
 from launcher.demo import ensure_demo
 from stages.node import Inbox, graph_info, session_config
 from test_faults import repeated, stage_pid
-from test_graph import ROOT, Launch, assert_same, graph_processes, in_process
+from test_graph import ROOT, Launch, assert_same, graph_processes, in_process, wait_for_tokens
 
 DEMO_CAMERA = ("--intrinsics", "700,700,320,240")
 GHOST = re.compile(r"ignored a result: frame 10000000\d\d is not within 10000 frames")
@@ -343,3 +343,37 @@ def test_an_inbox_holds_at_most_its_bytes_dropping_the_oldest_or_making_the_send
     assert box.get(0.01) == 0
     sender.join(5)
     assert not sender.is_alive() and [box.get(0.01), box.get(0.01)] == [1, 2] and box.dropped == 0
+
+
+def test_an_attached_worker_follows_its_endpoint_into_the_next_graph_and_does_its_work(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    demo = ensure_demo()
+    first = Launch("--source", "external", "--models", str(demo.models), *DEMO_CAMERA, "--listen", endpoint)
+    first.wait_ready()
+    worker = subprocess.Popen([sys.executable, "-m", "launcher.cli", "worker", "--connect", endpoint, "--id", "late"],
+                              cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        session = zenoh.open(session_config("client", connect=[endpoint]))
+        wait_for_tokens(session, ["worker/coarse/late"])  # serving the first graph
+        session.close()
+        first.proc.terminate()
+        first.proc.wait(30)
+        second = Launch("--source", "external", "--models", str(demo.models), *DEMO_CAMERA, "--listen", endpoint)
+        second.wait_ready()
+        session, graph = client(endpoint)
+        wait_for_tokens(session, ["worker/coarse/late"])  # the second graph's run, in its key
+        images = sorted(demo.images.iterdir())
+        for i, path in enumerate(images):
+            put(session, "moped/frames/0", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
+                graph.database_hash)
+        put(session, "moped/control/end", EndOfStream(len(images)), graph.run_id, graph.database_hash)
+        results = second.results()
+        session.close()
+    finally:
+        worker.send_signal(signal.SIGTERM)
+        _, worker_err = worker.communicate(timeout=30)
+    assert_same(results, in_process(demo.models, demo.camera, images))
+    assert any("late" in r["by"]["coarse"] + r["by"]["fine"] for r in results)
+    assert f"the graph at {endpoint} is a new run ({graph.run_id}): joined it" in worker_err, worker_err
