@@ -68,6 +68,14 @@ def external_graph():
     return demo, launch, endpoint, session, graph
 
 
+def send_frames(session, graph, images):
+    """The images as frames 0.. of an external-source graph, then its end of stream, stamped for ``graph``."""
+    for i, path in enumerate(images):
+        put(session, "moped/frames/0", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
+            graph.database_hash)
+    put(session, "moped/control/end", EndOfStream(len(images)), graph.run_id, graph.database_hash)
+
+
 def printed_results(launch, count, timeout=120):
     """Wait until the launch's sink has printed ``count`` frames (read from its stdout as they come)."""
     lines, deadline = [], time.time() + timeout
@@ -122,10 +130,7 @@ def test_a_result_and_a_token_of_another_run_are_ignored_and_only_this_runs_fram
         stale_token = session.liveliness().declare_token("moped/alive/a0a0a0a0a0a0a0a0/extraction")
         stale = Detections(0, "STALE-FRAME-FROM-GRAPH-A", [DetectionData("card11", np.zeros(3), np.ones(3), 9.0, 99)])
         put(session, "moped/detections", stale, "a0a0a0a0a0a0a0a0", graph.database_hash)
-        for i, path in enumerate(images):
-            put(session, "moped/frames/0", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
-                graph.database_hash)
-        put(session, "moped/control/end", EndOfStream(len(images)), graph.run_id, graph.database_hash)
+        send_frames(session, graph, images)
         results = launch.results()
         stale_token.undeclare()
     finally:
@@ -248,10 +253,7 @@ def test_forged_matches_and_far_future_detections_leave_memory_bounded_and_resul
             held.append({name: rss_mib(pids[name]) for name in ("sink", "launcher")})
         peak = rss_mib(pids["clustering"], "VmHWM")
         put(session, "moped/plan/fine", bytes(300 << 20), "", "")  # over the message size cap
-        for i, path in enumerate(images):
-            put(session, "moped/frames/0", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
-                graph.database_hash)
-        put(session, "moped/control/end", EndOfStream(len(images)), graph.run_id, graph.database_hash)
+        send_frames(session, graph, images)
         results = launch.results()
     finally:
         session.close()
@@ -365,10 +367,7 @@ def test_an_attached_worker_follows_its_endpoint_into_the_next_graph_and_does_it
         session, graph = client(endpoint)
         wait_for_tokens(session, ["worker/coarse/late"])  # the second graph's run, in its key
         images = sorted(demo.images.iterdir())
-        for i, path in enumerate(images):
-            put(session, "moped/frames/0", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
-                graph.database_hash)
-        put(session, "moped/control/end", EndOfStream(len(images)), graph.run_id, graph.database_hash)
+        send_frames(session, graph, images)
         results = second.results()
         session.close()
     finally:
