@@ -89,12 +89,13 @@ def measure(counts: list[int], repeats: int) -> dict:
         with tempfile.TemporaryDirectory() as tmp:
             for count in counts:
                 db = grown_database(base, count)
-                snapshot = snapshot_database(db, Path(tmp) / f"db{count}")
+                digest = database_hash(db)
+                snapshot = snapshot_database(db, digest, Path(tmp) / f"db{count}")
                 features = len(db.descriptors)
                 for r in range(repeats):
                     cache = Path(tmp) / f"cache{count}-{r}"
-                    cold = time_start(endpoint, session, snapshot, database_hash(db), cache)
-                    warm = time_start(endpoint, session, snapshot, database_hash(db), cache)
+                    cold = time_start(endpoint, session, snapshot, digest, cache)
+                    warm = time_start(endpoint, session, snapshot, digest, cache)
                     progress(f"{count} models ({features} features): cold {cold:.2f} s, warm {warm:.2f} s")
                     rows.append({"models": count, "features": features, "repeat": r, "cold_s": cold, "warm_s": warm})
     finally:

@@ -255,11 +255,12 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "moped-flow"
 
 
-def snapshot_database(db: ModelDatabase, root: Path | None = None) -> Path:
+def snapshot_database(db: ModelDatabase, digest: str, root: Path | None = None) -> Path:
     """The database as native files in ``root/databases/HASH`` (written once, atomically; the cache by
     default), so that every process of a run loads exactly what the launcher loaded, whatever happens to
-    the user's models folder while the graph runs."""
-    folder = (root or cache_dir()) / "databases" / database_hash(db)
+    the user's models folder while the graph runs. ``digest`` is ``database_hash(db)``, which the caller has
+    computed already (it names the run's database)."""
+    folder = (root or cache_dir()) / "databases" / digest
     if folder.is_dir():
         return folder
     try:

@@ -73,7 +73,7 @@ class Graph:
         self.run_id, self.database = secrets.token_hex(8), database_hash(db)
         # The source's end of stream carries a secret only the source and sink know (none from outside).
         self.end_token = "" if source == EXTERNAL else secrets.token_hex(8)
-        self.model_names, self.models = db.names, str(snapshot_database(db))
+        self.model_names, self.models = db.names, str(snapshot_database(db, self.database))
         self.flow, self.camera, self.config = flow, camera, config
         self.source, self.as_json, self.frames, self.cv_threads = source, as_json, frames, cv_threads
         self.record, self.recording, self.live_fps = record, None, live_fps
@@ -285,8 +285,7 @@ class FrameProgress:
     def replay_to_sink(self, session: zenoh.Session) -> int:
         """Publish again the results the sink has not printed (and the end of stream); how many."""
         with self._lock:
-            pending = [self.unprinted.items[f][0] for f in sorted(self.unprinted.items)]
-            pending += [self.end] if self.end else []
+            pending = self.unprinted.in_order() + ([self.end] if self.end else [])
         for key, payload in pending:
             session.put(key, payload)
         return len(pending)

@@ -498,6 +498,10 @@ class HeldResults:
     def below(self, frame_id: int) -> list[int]:
         return [f for f in self.items if f < frame_id]
 
+    def in_order(self) -> list:
+        """The items held, by frame id."""
+        return [self.items[f][0] for f in sorted(self.items)]
+
 
 def stage_main(run) -> None:
     """Entry point of ``python -m stages.<stage> --spec JSON``: build the spec, run the stage; a router

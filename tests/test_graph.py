@@ -5,7 +5,6 @@ worker attached at run time, survive garbage on a topic, and leave no process be
 """
 import json
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +21,7 @@ from common.geometry import quaternion_to_matrix
 from common.models import load_database
 from common.pipeline import Detector
 from launcher.demo import ensure_demo
+from launcher.graph import free_endpoint
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
 from stages.node import graph_info, session_config
 
@@ -189,9 +189,7 @@ def test_ctrl_c_stops_every_process_and_exits_zero():
 
 def test_two_graphs_join_one_running_router_under_their_own_prefixes_and_each_equals_in_process(tmp_path):
     demo = ensure_demo()
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    endpoint = free_endpoint("tcp/127.0.0.1:0")
     router = zenoh.open(session_config("router", listen=[endpoint]))  # another robot's router, say
     doc = yaml.safe_load((ROOT / "dataflow.yaml").read_text())
     doc.setdefault("zenoh", {})["prefix"] = "other/"

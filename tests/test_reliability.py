@@ -25,6 +25,7 @@ import zenoh
 
 from common.messages import (ClusterData, DetectionData, Detections, EndOfStream, Frame, MatchesMsg, Work, encode)
 from launcher.demo import ensure_demo
+from launcher.graph import free_endpoint
 from stages.node import Inbox, graph_info, session_config
 from test_faults import repeated, stage_pid
 from test_graph import ROOT, Launch, assert_same, graph_processes, in_process, wait_for_tokens
@@ -296,9 +297,7 @@ def test_idle_connections_to_the_router_lock_out_neither_a_restarted_stage_nor_a
 
 
 def test_an_absent_router_or_a_nonsense_endpoint_is_one_line_and_a_non_zero_exit(tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        closed = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    closed = free_endpoint("tcp/127.0.0.1:0")  # a port nothing listens on
     cases = [(["worker", "--connect", "nonsense"], "moped: error: --connect 'nonsense': not a zenoh endpoint"),
              (["worker", "--connect", closed, "--connect-wait", "1"],
               f"moped: error: cannot connect to {closed} within 1 s (is the graph running there?")]
@@ -348,9 +347,7 @@ def test_an_inbox_holds_at_most_its_bytes_dropping_the_oldest_or_making_the_send
 
 
 def test_an_attached_worker_follows_its_endpoint_into_the_next_graph_and_does_its_work(tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    endpoint = free_endpoint("tcp/127.0.0.1:0")
     demo = ensure_demo()
     first = Launch("--source", "external", "--models", str(demo.models), *DEMO_CAMERA, "--listen", endpoint)
     first.wait_ready()
