@@ -200,12 +200,19 @@ class SinkProgress:
 @dataclass
 class GraphInfo:
     """What the launcher serves on ``graph`` (a queryable) to processes that join from outside: the run id
-    and database hash every message must carry, and the database's model names."""
+    and database hash every message must carry, and the database's model names; and what a stage needs so
+    that it needs no files (stages.serving): the DetectorConfig overrides (the seed included), the camera
+    (Camera.to_dict), the passes' deadlines and the sha256 of the database's archive (a blob on
+    ``graph/blob/``)."""
     run_id: str
     database_hash: str
     models: list
     frame_id: int = -1
     stamps: dict = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+    camera: dict = field(default_factory=dict)
+    deadlines: dict = field(default_factory=dict)
+    database_blob: str = ""
 
 
 MESSAGE_TYPES = {cls.__name__: cls for cls in (Frame, FeaturesMsg, MatchesMsg, Plan, ClusterData, Work,

@@ -13,7 +13,8 @@
 | ``control/dropped`` | FrameDropped (frame id, stage, reason) | any stage -> source, sink |
 | ``control/restarted`` | StageRestarted (node, exit reason) | launcher -> source |
 | ``control/printed`` | SinkProgress (next frame to print) | sink -> launcher |
-| ``graph`` | GraphInfo (run id, database hash, deadlines), a queryable | launcher -> processes joining |
+| ``graph`` | GraphInfo (run id, database hash and archive, config, camera, deadlines), a queryable | launcher -> processes joining |
+| ``graph/blob/<sha256>``, ``graph/blob/<sha256>/<i>`` | a blob's size and chunk count, its chunk i (stages.serving), a queryable | launcher -> processes joining |
 | ``alive/<run>/<node>``, ``alive/<run>/worker/<pass>/<id>`` | liveliness tokens | every process |
 
 Liveliness tokens carry the graph's run id in their key, so that a process of another graph (an orphan of a
@@ -76,6 +77,16 @@ class Topics:
     @property
     def graph(self) -> str:
         return self._k("graph")
+
+    def blob(self, sha: str) -> str:
+        return self._k("graph", "blob", sha)
+
+    def blob_chunk(self, sha: str, index: int) -> str:
+        return self._k("graph", "blob", sha, index)
+
+    @property
+    def blobs(self) -> str:
+        return self._k("graph", "blob", "**")
 
     def alive(self, node: str) -> str:
         return self._k("alive", self.run, node)

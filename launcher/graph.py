@@ -142,7 +142,16 @@ class Graph:
                                    f"(another graph running? use --listen tcp/127.0.0.1:0)") from None
         self._tokens = self.session.liveliness().declare_subscriber(self.topics.all_alive(), self._on_token,
                                                                     history=True)
-        info = encode(GraphInfo(self.run_id, self.database, self.model_names), self.run_id, self.database)
+        # A process attached from another machine needs no files: the graph serves the database's snapshot
+        # (an archive, by its sha256, stages.serving), the camera, the configuration and the deadlines.
+        from stages.serving import blob_sha, database_archive, serve_blobs
+        archive = database_archive(Path(self.models))
+        self.database_blob = blob_sha(archive)
+        self._blobs = serve_blobs(self.session, self.topics, {self.database_blob: archive})
+        deadlines = {p: self.flow.timeout_s(p) for p in ("coarse", "fine")}
+        info = encode(GraphInfo(self.run_id, self.database, self.model_names, config=dict(self.config),
+                                camera=self.camera.to_dict(), deadlines=deadlines, database_blob=self.database_blob),
+                      self.run_id, self.database)
         self._info = self.session.declare_queryable(self.topics.graph,
                                                     lambda query: query.reply(query.key_expr, info))
         self.progress.follow(self.session)

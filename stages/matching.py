@@ -8,10 +8,10 @@ from stages.node import Node, NodeSpec, stage_main
 
 
 def run(spec: NodeSpec) -> None:
+    node = Node(spec)  # first: a process attached from outside takes its config and database from the graph
     config = spec.detector_config()
-    db = spec.model_database()
+    db = spec.model_database(node.session)
     index = MatchIndex(db, config.matching)
-    node = Node(spec)
     node.subscribe(node.topics.features(spec.replica), FeaturesMsg)
     node.announce()
 

@@ -168,17 +168,24 @@ class NodeSpec:
     def detector_config(self) -> DetectorConfig:
         return DetectorConfig().with_overrides(self.config)
 
-    def model_database(self):
-        """The run's model database (the launcher's snapshot); JoinError when its content hash is not the
-        run's: a process with another database must not join, or its model indices would name other models."""
+    def model_database(self, session: zenoh.Session | None = None):
+        """The run's model database (the launcher's snapshot; a process attached from outside, with no
+        ``models``, fetches it through ``session`` from the graph: stages.serving.fetch_database); JoinError
+        when its content hash is not the run's: a process with another database must not join, or its model
+        indices would name other models."""
         from common.models import ModelError, database_hash, load_database
+        models = self.models
+        if not models and session is not None:
+            from stages.serving import fetch_database
+            models = str(fetch_database(session, Topics(self.prefix), self.database,
+                                        self.options.get("database_blob", "")))
         try:
-            db, errors = load_database(self.models)
+            db, errors = load_database(models)
         except ModelError as exc:
             raise JoinError(str(exc)) from None
         found = database_hash(db)
         if errors or found != self.database:
-            raise JoinError(f"model database {self.models} is {found[:12]}, this graph's is {self.database[:12]}"
+            raise JoinError(f"model database {models} is {found[:12]}, this graph's is {self.database[:12]}"
                             f"{f' ({errors[0]})' if errors else ''}: refusing to join")
         return db
 
@@ -239,6 +246,12 @@ class Node:
         if joined:  # started outside the launcher (moped worker): join the graph that is running
             info = graph_info(self.session, spec.prefix)
             spec.run, spec.database = info.run_id, info.database_hash
+            # and what the graph serves, so that nothing is copied here (stages.serving)
+            spec.config = spec.config or dict(info.config)
+            spec.camera = spec.camera or dict(info.camera)
+            if not spec.options.get("deadlines") and info.deadlines:
+                spec.options["deadlines"] = dict(info.deadlines)
+            spec.options["database_blob"] = info.database_blob
         self.topics = Topics(spec.prefix, spec.run)
         self._stop = threading.Event()
         self.inbox = Inbox(max(1, spec.queue_size) * INBOX_MESSAGES_PER_FRAME, INBOX_MAX_BYTES, spec.queue_policy,
