@@ -147,8 +147,8 @@ class _Stderr:
 
 
 def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: int = 4, warmup: int = 200,
-         sample_every: int = 100, report_every: int = 500, stall_s: float = 120.0, dataflow: str | None = None,
-         extractors: int = 1) -> SoakResult:
+         sample_every: int = 100, report_every: int = 500, stall_s: float = 120.0,
+         dataflow: str | None = None) -> SoakResult:
     """Run ``frames`` frames (the images in turn) through a graph launched for the purpose; see the module."""
     result = SoakResult(frames, warmup=min(warmup, frames))
     cmd = [sys.executable, "-m", "launcher.cli", "launch", *([dataflow] if dataflow else []), "--source", "external",
@@ -204,12 +204,11 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
                 cond.notify_all()
 
         subs = [session.declare_subscriber(k, on_result) for k in (topics.detections, topics.dropped)]
-        pubs = [session.declare_publisher(topics.frames(r), congestion_control=zenoh.CongestionControl.BLOCK,
-                                          reliability=zenoh.Reliability.RELIABLE) for r in range(extractors)]
-        for pub in pubs:
-            until = time.time() + 30
-            while not pub.matching_status.matching and time.time() < until:
-                time.sleep(0.02)
+        pub = session.declare_publisher(topics.ingress, congestion_control=zenoh.CongestionControl.BLOCK,
+                                        reliability=zenoh.Reliability.RELIABLE)
+        until = time.time() + 30
+        while not pub.matching_status.matching and time.time() < until:
+            time.sleep(0.02)
         pids = graph_processes(proc.pid)
 
         def sample():
@@ -239,7 +238,7 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
             wait_below(window - 1)
             now = time.time()
             k = i % len(images)
-            pubs[i % extractors].put(encode(Frame(i, str(images[k]), "png", data[k], [], "uint8",
+            pub.put(encode(Frame(i, str(images[k]), "png", data[k], [], "uint8",
                                                   {"source": [now, now]}), graph.run_id, graph.database_hash))
             result.sent += 1
             finished = len(done)

@@ -39,7 +39,8 @@ def stamp(stamps: dict, stage: str, start: float) -> dict:
 @dataclass
 class Frame:
     """An input image: ``data`` is JPEG/PNG bytes (``encoding`` "jpeg"/"png") or raw pixels ("raw", with
-    ``shape`` and ``dtype``). ``name`` says where it came from (a path, ``camera:0#17``)."""
+    ``shape`` and ``dtype``). ``name`` says where it came from (a path, ``camera:0#17``). ``matcher`` is the
+    matching process its features go to (the source chooses it)."""
     frame_id: int
     name: str
     encoding: str
@@ -47,6 +48,7 @@ class Frame:
     shape: list = field(default_factory=list)
     dtype: str = "uint8"
     stamps: dict = field(default_factory=dict)
+    matcher: str = ""
 
 
 @dataclass
@@ -215,10 +217,20 @@ class GraphInfo:
     database_blob: str = ""
 
 
+@dataclass
+class UserData:
+    """Data a node of the user's own sends that is not a message of the graph (stages.user_node).
+    ``value`` is any msgpack data: maps with string keys, lists, numbers, strings, bytes, None (numpy arrays
+    travel as in every message and arrive as their ``{"dtype", "shape", "data"}`` maps)."""
+    value: Any
+    frame_id: int = -1
+    stamps: dict = field(default_factory=dict)
+
+
 MESSAGE_TYPES = {cls.__name__: cls for cls in (Frame, FeaturesMsg, MatchesMsg, Plan, ClusterData, Work,
                                                HypothesisData, Hypotheses, DetectionData, Detections,
                                                EndOfStream, FrameDropped, StageRestarted, SinkProgress,
-                                               GraphInfo)}
+                                               GraphInfo, UserData)}
 _NESTED = {("Work", "clusters"): ClusterData, ("Hypotheses", "results"): HypothesisData,
            ("Detections", "objects"): DetectionData}
 

@@ -63,7 +63,7 @@ def _fields_schema(cls: type) -> dict:
             item = _fields_schema(nested)
             props[f.name] = {"type": "array", "items": {"type": "array", "items": item} if cls is Hypotheses else item}
         else:
-            props[f.name] = _PLAIN[f.type]
+            props[f.name] = _PLAIN.get(f.type, {})  # {}: any value (UserData's)
         if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             required.append(f.name)
     return {"title": cls.__name__, "type": "object", "properties": props, "required": required}
@@ -425,9 +425,9 @@ def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: fl
     ``stall_s`` without progress; otherwise up to ``linger_s`` without progress), and lingers a moment:
     a zenoh session closed right after a put can lose that put on its way to some subscribers.
     Into a running ``graph``, every message is re-stamped with its run id and database (else the graph's
-    stages drop them as another run's)."""
+    stages drop them as another run's), and frames go to its ``input/frames``."""
     wanted = topic_filter(list(patterns))
-    completions = _Completions(session, prefix)
+    completions, ingress = _Completions(session, prefix), Topics(prefix).ingress
     publishers: dict[str, zenoh.Publisher] = {}
     published, start_ns = 0, int(start_s * 1e9)
     try:
@@ -451,15 +451,17 @@ def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: fl
                     delay = wall0 + (rec.log_ns - t0_ns) / 1e9 / rate - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
-                if rec.topic not in publishers:
-                    publishers[rec.topic] = session.declare_publisher(
-                        rec.topic, congestion_control=zenoh.CongestionControl.BLOCK,
+                # into a running graph, frames enter by its source (which picks the processes for them)
+                topic = ingress if graph is not None and rec.schema == "moped/Frame" else rec.topic
+                if topic not in publishers:
+                    publishers[topic] = session.declare_publisher(
+                        topic, congestion_control=zenoh.CongestionControl.BLOCK,
                         reliability=zenoh.Reliability.RELIABLE)
                     deadline = time.monotonic() + match_s
-                    while not publishers[rec.topic].matching_status.matching and time.monotonic() < deadline:
+                    while not publishers[topic].matching_status.matching and time.monotonic() < deadline:
                         time.sleep(0.02)
-                publishers[rec.topic].put(rec.data if graph is None or rec.encoding != MSGPACK
-                                          else restamp(rec.data, graph.run_id, graph.database_hash))
+                publishers[topic].put(rec.data if graph is None or rec.encoding != MSGPACK
+                                      else restamp(rec.data, graph.run_id, graph.database_hash))
                 published += 1
             completions.wait(sent, 1, stall_s if fast else linger_s, running, strict=fast)
             with completions.cond:

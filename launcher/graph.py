@@ -5,6 +5,8 @@ The launcher opens the one listening zenoh router (``zenoh.listen`` of dataflow.
 default); every stage process connects to it as a client (multicast scouting off). It waits for every
 process's liveliness token, then starts the source; results are printed by the sink in frame order.
 End of input, Ctrl-C or SIGTERM stop every process (SIGTERM, then SIGKILL after a grace period).
+A node of the user's own (a ``path`` in dataflow.yaml) runs as ``python PATH ARGS`` beside the stages
+(``user_node_command``, stages.user_node) and is waited for, restarted and stopped like them.
 
 A stage process that dies is restarted (``Supervisor``), after a back-off that doubles with each restart
 within a minute. Once it is live again the launcher says so on ``control/restarted``: the source then
@@ -33,9 +35,9 @@ from common.config import ConfigError, DetectorConfig, parse_set_options
 from common.messages import (Detections, EndOfStream, FrameDropped, GraphInfo, MessageError, SinkProgress,
                              StageRestarted, decode, encode)
 from common.models import ModelDatabase, database_hash, snapshot_database
-from common.topics import Topics
-from launcher.dataflow import Dataflow, DataflowError, load_dataflow
-from stages.node import ConnectError, HeldResults, NodeSpec, open_client, session_config
+from common.topics import SCALABLE, Topics
+from launcher.dataflow import USER_STAGE, Dataflow, DataflowError, NodeDef, load_dataflow
+from stages.node import ConnectError, HeldResults, JoinError, NodeSpec, open_client, session_config
 from stages.source import EXTERNAL
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,6 +61,21 @@ def free_endpoint(endpoint: str) -> str:
     with socket.socket() as s:
         s.bind((host.strip("[]"), 0))
         return f"{proto}/{host}:{s.getsockname()[1]}"
+
+
+def user_node_command(spec: NodeSpec) -> tuple[list[str], str, dict]:
+    """How a node of the user's own runs: ``python PATH ARGS`` in the dataflow file's folder, with its ``env``
+    added, the project on ``PYTHONPATH`` and its configuration (JSON) in ``MOPED_NODE_CONFIG``."""
+    from stages.user_node import CONFIG_ENV
+    options = spec.options
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **options["env"]}
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
+    env[CONFIG_ENV] = json.dumps({
+        "endpoint": spec.endpoint, "prefix": spec.prefix, "run": spec.run, "database": spec.database,
+        "credentials": spec.credentials, "node": spec.node, "inputs": options["inputs"],
+        "outputs": options["outputs"], "queue_size": spec.queue_size, "queue_sizes": options["queue_sizes"],
+        "queue_policy": spec.queue_policy})
+    return [sys.executable, options["path"], *options["args"]], options["cwd"], env
 
 
 class Graph:
@@ -88,17 +105,31 @@ class Graph:
         self._alive: set[str] = set()
         self._lock = threading.Lock()
 
-    def spec(self, node_id: str, stage: str, replica: int, queue_size: int, policy: str, **options) -> NodeSpec:
-        replicas = {n.stage: n.replicas for n in self.flow.nodes}
+    def spec(self, node_id: str, stage: str, queue_size: int, policy: str, **options) -> NodeSpec:
         deadlines = {p: self.flow.timeout_s(p) for p in ("coarse", "fine")}
-        return NodeSpec(node_id, stage, self.endpoint, self.flow.prefix, replica, replicas, queue_size, policy,
+        return NodeSpec(node_id, stage, self.endpoint, self.flow.prefix, queue_size, policy,
                         self.config, self.models, self.camera.to_dict(),
                         {"cv_threads": self.cv_threads, "deadlines": deadlines, **options},
                         self.flow.credentials or "", self.run_id, self.database)
 
+    def user_spec(self, node: NodeDef) -> NodeSpec:
+        """A node of the user's own: its inputs' and outputs' key expressions, from the dataflow's wiring."""
+        return NodeSpec(node=node.id, stage=USER_STAGE, endpoint=self.endpoint, prefix=self.flow.prefix,
+                        queue_size=node.queue_size, queue_policy=node.queue_policy,
+                        credentials=str(Path(self.flow.credentials).resolve()) if self.flow.credentials else "",
+                        run=self.run_id, database=self.database,
+                        options={"path": node.path, "args": node.args, "env": node.env,
+                                 "cwd": self.flow.folder or str(ROOT), "inputs": self.flow.input_topics(node),
+                                 "outputs": self.flow.output_topics(node),
+                                 "queue_sizes": {k: node.input_queues.get(k, node.queue_size) for k in node.inputs}})
+
     def spawn(self, spec: NodeSpec) -> subprocess.Popen:
-        cmd = [sys.executable, "-m", STAGE_MODULES[spec.stage], "--spec", json.dumps(dataclasses.asdict(spec))]
-        proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True)
+        if spec.stage == USER_STAGE:  # its stdout goes to stderr: the launcher's stdout is the sink's results
+            cmd, cwd, env = user_node_command(spec)
+            proc = subprocess.Popen(cmd, cwd=cwd, env=env, start_new_session=True, stdout=2)
+        else:
+            cmd = [sys.executable, "-m", STAGE_MODULES[spec.stage], "--spec", json.dumps(dataclasses.asdict(spec))]
+            proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True)
         self.processes[spec.node], self.specs[spec.node] = proc, spec
         return proc
 
@@ -167,21 +198,26 @@ class Graph:
         for node in self.flow.nodes:
             if node.stage == "source":
                 continue
+            if node.path is not None:  # a node of the user's own
+                self.spawn(self.user_spec(node))
+                expected.append(node.id)
+                continue
             for r in range(node.replicas):
                 node_id = node.id if node.replicas == 1 else f"{node.id}.{r}"
                 options = {"json": self.as_json, "end_token": self.end_token} if node.stage == "sink" else {}
-                proc = self.spawn(self.spec(node_id, node.stage, r, node.queue_size, node.queue_policy, **options))
+                proc = self.spawn(self.spec(node_id, node.stage, node.queue_size, node.queue_policy, **options))
                 expected.append(node_id)
                 sink = proc if node.stage == "sink" else sink
         self.wait_alive(expected)
-        if self.source == EXTERNAL:
-            log(f"graph ready, frames from outside (e.g. moped replay FILE --connect {self.endpoint})")
-            return sink
         src = self.flow.node("source")
-        self.spawn(self.spec(src.id, "source", 0, src.queue_size, src.queue_policy, source=self.source,
+        self.spawn(self.spec(src.id, "source", src.queue_size, src.queue_policy, source=self.source,
                              end_token=self.end_token,
                              frames=self.frames, live_fps=self.live_fps,
                              frame_timeout_s=self.flow.timeout_s("source")))
+        if self.source == EXTERNAL:  # the source relays what comes on input/frames
+            self.wait_alive([src.id])
+            log(f"graph ready, frames from outside on {self.topics.ingress} (e.g. moped replay FILE "
+                f"--connect {self.endpoint})")
         return sink
 
     def stop(self, grace: float = 5.0) -> None:
@@ -327,7 +363,7 @@ class Supervisor:
             if code is None or name in self.due:
                 continue
             spec = self.graph.specs[name]
-            if code == 0 and spec.stage in ("source", "sink"):
+            if code == 0 and spec.stage in ("source", "sink", USER_STAGE):  # done
                 self.source_done |= spec.stage == "source"
                 continue
             self._died(name, code, now)
@@ -365,10 +401,12 @@ class Supervisor:
     def _announce(self, name: str, reason: str, n: int) -> None:
         spec = self.graph.specs[name]
         log(f"stage {name} is live again (restart {n})")
+        if spec.stage == USER_STAGE:
+            return  # no stage waits on a node of the user's own
         if spec.stage == "sink":
             sent = self.graph.progress.replay_to_sink(self.graph.session)
             log(f"gave the restarted sink {sent} results it had not printed")
-        elif spec.stage not in ("source", "coarse", "fine"):  # workers' clusters were reassigned already
+        elif spec.stage != "source" and spec.stage not in SCALABLE:  # their work was sent again already
             self.graph.session.put(self.graph.topics.restarted, encode(StageRestarted(name, spec.stage, reason, n),
                                                                        self.graph.run_id, self.graph.database))
 
@@ -443,23 +481,70 @@ def cmd_launch(args) -> int:
         fail(str(exc))
 
 
-def cmd_worker(args) -> int:
-    """Attach one RANSAC/LM worker to a running graph (on this machine or another)."""
+ATTACHABLE = ("extraction", "matching", "coarse", "fine", "all")
+
+
+def worker_stage(args) -> str:
+    """The stage ``moped worker`` runs: ``--stage``, or ``--pass`` (the worker passes' older name; ``both``
+    is one RANSAC/LM worker serving both passes, the default)."""
     from launcher.cli import fail
-    passes = ["coarse", "fine"] if args.passes == "both" else [args.passes]
+    if args.stage and args.passes and args.stage != args.passes:
+        fail(f"--stage {args.stage} and --pass {args.passes} disagree: give one")
+    return args.stage or args.passes or "both"
+
+
+def cmd_worker(args) -> int:
+    """Attach one process of a scalable stage to a running graph (on this machine or another): extraction,
+    matching or a RANSAC/LM worker; ``all`` starts one of each (a worker serving both passes) and stops them
+    together. The graph serves what each needs (database, camera, configuration), so nothing is copied."""
+    from launcher.cli import fail
+    stage = worker_stage(args)
+    if stage == "all":
+        return attach_all(args)
     worker_id = args.id or f"{socket.gethostname()}-{os.getpid()}"
     check_credentials(args.credentials)
-    spec = NodeSpec(f"worker-{worker_id}", "coarse", args.connect, args.prefix,
-                    options={"worker_id": worker_id, "passes": passes, "cv_threads": 1,
+    passes = ["coarse", "fine"] if stage == "both" else [stage]
+    stage = "coarse" if stage == "both" else stage
+    name = f"worker-{worker_id}" if stage in ("coarse", "fine") else f"{stage}-{worker_id}"
+    spec = NodeSpec(name, stage, args.connect, args.prefix,
+                    options={"worker_id": worker_id, "passes": passes, "cv_threads": args.cv_threads,
                              "connect_wait_s": args.connect_wait},
                     credentials=args.credentials or "")
-    from stages import worker
-    log(f"worker {worker_id} serving {', '.join(passes)} on {args.connect}")
+    import importlib
+    import cv2
+    cv2.setNumThreads(args.cv_threads)
+    module = importlib.import_module(STAGE_MODULES[stage])
+    log(f"{' and '.join(passes) if stage in ('coarse', 'fine') else stage} process {worker_id} attaching to "
+        f"{args.connect}")
     try:
-        worker.run(spec)  # joins the graph running there: its run id, from the launcher
-    except ConnectError as exc:
+        module.run(spec)  # joins the graph running there: its run id, database, camera and configuration
+    except (ConnectError, JoinError) as exc:
         fail(str(exc))
     return 0
+
+
+def attach_all(args) -> int:
+    """``moped worker --stage all``: one extraction, one matching and one worker process (both passes), each
+    a ``moped worker`` of its own; a signal is passed on to them, and the exit code is the worst of theirs."""
+    common = ["--connect", args.connect, "--prefix", args.prefix, "--connect-wait", str(args.connect_wait),
+              "--cv-threads", str(args.cv_threads)] + (["--credentials", args.credentials] if args.credentials else [])
+    children = []
+    for stage in ("extraction", "matching", "both"):
+        ids = ["--id", f"{args.id}-{stage}"] if args.id else []
+        flag = ["--pass", "both"] if stage == "both" else ["--stage", stage]
+        children.append(subprocess.Popen([sys.executable, "-m", "launcher.cli", "worker", *flag, *common, *ids]))
+
+    def pass_on(sig, _frame):
+        for child in children:
+            if child.poll() is None:
+                child.send_signal(sig)
+    previous = {sig: signal.signal(sig, pass_on) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        codes = [child.wait() for child in children]
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return max(codes, key=abs)
 
 
 def add_commands(sub) -> None:
@@ -484,9 +569,14 @@ def add_commands(sub) -> None:
                    help="OpenCV threads per stage process (1 suits pipelining; the cores for one frame at a time)")
     add_detector_options(p, models_required=False)
     p.set_defaults(func=cmd_launch)
-    p = sub.add_parser("worker", help="attach one more RANSAC/LM worker to a running graph")
+    p = sub.add_parser("worker", help="attach one more process of a scalable stage to a running graph")
     p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the graph's router endpoint")
-    p.add_argument("--pass", dest="passes", choices=["coarse", "fine", "both"], default="both")
+    p.add_argument("--stage", choices=ATTACHABLE, help="extraction, matching, a worker of the coarse or fine pass, "
+                   "or all: one extraction, one matching and one worker of both passes (default: a worker of "
+                   "both passes)")
+    p.add_argument("--pass", dest="passes", choices=["coarse", "fine", "both"],
+                   help="the worker passes to serve (an alias of --stage coarse|fine; both: one worker for both)")
+    p.add_argument("--cv-threads", type=int, default=1, help="OpenCV threads of the process (default 1)")
     p.add_argument("--prefix", default="moped/")
     p.add_argument("--id", help="worker id (default HOST-PID)")
     p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")

@@ -1,4 +1,6 @@
-"""Stage 1, feature extraction: Frame -> FeaturesMsg (SIFT), one replica per ``frames/<r>`` topic."""
+"""Stage 1, feature extraction: Frame -> FeaturesMsg (SIFT). Each process reads ``frames/<its id>`` (the
+source sends it frames while its token is live) and sends the features to the matching process the frame
+names. Launched with the graph (``replicas``) or attached at run time (``moped worker --stage extraction``)."""
 import time
 
 from common.features import ImageError, check_pixels, decode_image, extract_features, to_gray
@@ -27,8 +29,8 @@ def frame_image(frame: Frame, max_pixels: int) -> np.ndarray:
 
 def run(spec: NodeSpec) -> None:
     node, config, camera = Node(spec), spec.detector_config(), spec.camera_model()
-    matchers = spec.replicas.get("matching", 1)
-    node.subscribe(node.topics.frames(spec.replica), Frame)
+    process = spec.options.get("worker_id", spec.node)
+    node.subscribe(node.topics.frames(process), Frame)
     node.announce()
 
     def on_frame(topic: str, frame: Frame) -> None:
@@ -41,12 +43,15 @@ def run(spec: NodeSpec) -> None:
             log(spec.node, f"frame {frame.frame_id}: {reason}")
             node.put(node.topics.dropped, FrameDropped(frame.frame_id, frame.name, "extraction", reason))
             return
+        if not frame.matcher:
+            raise ValueError(f"frame {frame.frame_id} names no matching process")
         features = extract_features(gray, config.extraction, camera)
         ms = (time.perf_counter() - t0) * 1000
-        node.put(node.topics.features(frame.frame_id % matchers),
+        node.put(node.topics.features(frame.matcher),
                  FeaturesMsg(frame.frame_id, frame.name, features.xy, features.descriptors, {"extract": ms},
-                             stamp(frame.stamps, "extract", start), {"extraction": spec.node}))
+                             stamp(frame.stamps, "extract", start), {"extraction": process}))
 
+    node.announce(node.topics.worker_alive("extraction", process))  # subscribed: frames may come
     node.run(on_frame)
 
 

@@ -1,4 +1,6 @@
-"""Stage 2, matching: FeaturesMsg -> MatchesMsg against the model database."""
+"""Stage 2, matching: FeaturesMsg -> MatchesMsg against the model database. Each process reads
+``features/<its id>`` (the features of the frames the source named it for, while its token is live).
+Launched with the graph (``replicas``) or attached at run time (``moped worker --stage matching``)."""
 import time
 
 from common.features import Features
@@ -12,7 +14,8 @@ def run(spec: NodeSpec) -> None:
     config = spec.detector_config()
     db = spec.model_database(node.session)
     index = MatchIndex(db, config.matching)
-    node.subscribe(node.topics.features(spec.replica), FeaturesMsg)
+    process = spec.options.get("worker_id", spec.node)
+    node.subscribe(node.topics.features(process), FeaturesMsg)
     node.announce()
 
     def on_features(topic: str, msg: FeaturesMsg) -> None:
@@ -22,8 +25,9 @@ def run(spec: NodeSpec) -> None:
         ms = (time.perf_counter() - t0) * 1000
         node.put(node.topics.matches, MatchesMsg(msg.frame_id, msg.name, m.query, m.row, m.model, m.xy, m.xyz,
                                                  {**msg.timings_ms, "match": ms}, stamp(msg.stamps, "match", start),
-                                                 {**msg.by, "matching": spec.node}))
+                                                 {**msg.by, "matching": process}))
 
+    node.announce(node.topics.worker_alive("matching", process))  # subscribed: features may come
     node.run(on_features)
 
 

@@ -153,8 +153,6 @@ class NodeSpec:
     stage: str
     endpoint: str
     prefix: str = "moped/"
-    replica: int = 0
-    replicas: dict = field(default_factory=dict)
     queue_size: int = 8
     queue_policy: str = "backpressure"
     config: dict = field(default_factory=dict)
@@ -356,6 +354,33 @@ class Node:
         self.session.close()
 
 
+class LiveSet:
+    """The ids of one scalable stage's live processes (common.topics.SCALABLE), from their liveliness tokens
+    ``alive/<run>/worker/<stage>/<id>``. ``on_leave(id)`` is called when a token goes: the process died, was
+    killed, left (Ctrl-C undeclares it at once) or lost its link (the router notices within the lease)."""
+
+    def __init__(self, node: Node, stage: str, on_leave=None):
+        self.stage, self._on_leave = stage, on_leave
+        self._ids: set[str] = set()
+        self._lock = threading.Lock()
+        self._sub = node.session.liveliness().declare_subscriber(node.topics.workers_alive(stage), self._on_token,
+                                                                 history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        process = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._ids.add(process)
+                return
+            self._ids.discard(process)
+        if self._on_leave is not None:
+            self._on_leave(process)
+
+    def ids(self) -> set[str]:
+        with self._lock:
+            return set(self._ids)
+
+
 class WorkerPool:
     """The live RANSAC/LM workers of one pass, from their liveliness tokens, and the dispatch of a frame's
     clusters to them with best-fit decreasing (common.scheduler).
@@ -370,13 +395,11 @@ class WorkerPool:
     def __init__(self, node: Node, pass_name: str):
         self.node, self.pass_name = node, pass_name
         self.deadline_s = float(node.spec.options.get("deadlines", {}).get(pass_name, 10.0))
-        self.live: set[str] = set()
         self.late: set[str] = set()  # workers that missed a deadline and have not answered since
         self.outstanding: dict[tuple, tuple[Work, float]] = {}  # (frame, worker, cluster ids) -> (work, sent at)
         self._lock = threading.Lock()
         self._results = node.session.declare_subscriber(node.topics.hypotheses(pass_name), self._on_result)
-        self._sub = node.session.liveliness().declare_subscriber(
-            node.topics.workers_alive(pass_name), self._on_token, history=True)
+        self.live = LiveSet(node, pass_name, self._on_leave)
         threading.Thread(target=self._watch_deadlines, daemon=True).start()
 
     def _on_result(self, sample: zenoh.Sample) -> None:
@@ -388,13 +411,8 @@ class WorkerPool:
             self.outstanding.pop((msg.frame_id, msg.worker, tuple(msg.cluster_ids)), None)
             self.late.discard(msg.worker)
 
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        worker = str(sample.key_expr).rsplit("/", 1)[-1]
+    def _on_leave(self, worker: str) -> None:
         with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.live.add(worker)
-                return
-            self.live.discard(worker)
             self.late.discard(worker)
             orphaned = [self.outstanding.pop(key)[0] for key in list(self.outstanding) if key[1] == worker]
         if orphaned:  # not on zenoh's delivery thread: waiting for a live worker must not block it
@@ -439,8 +457,9 @@ class WorkerPool:
         """The live workers (those not late, when there are any), waiting up to ``wait_s`` for a first one."""
         deadline = time.time() + wait_s
         while True:
+            ids = self.live.ids()
             with self._lock:
-                live = sorted(self.live - self.late) or sorted(self.live)
+                live = sorted(ids - self.late) or sorted(ids)
             if live or time.time() > deadline or not self.node.running:
                 return live
             time.sleep(0.05)

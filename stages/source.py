@@ -1,9 +1,11 @@
-"""The frame source: images, a video file or a camera -> Frame messages, round-robin over extraction
-replicas. At most ``queue_size`` frames are in flight. File inputs wait for the graph (nothing dropped); a
-live input (a camera, or files paced with ``live_fps``) keeps only the newest frame waiting and reports each
-older one dropped. The source ends (EndOfStream) once every frame it produced has a result or is dropped."""
+"""The frame source: images, a video file or a camera (or, with ``external``, frames published on
+``input/frames``) -> Frame messages, each to the least loaded extraction and matching processes. At most
+``queue_size`` frames are in flight. File inputs wait for the graph (nothing dropped); a live input (a
+camera, or files paced with ``live_fps``) keeps only the newest frame waiting and reports each older one
+dropped. The source ends (EndOfStream) once every frame it produced has a result or is dropped."""
 from __future__ import annotations
 
+import collections
 import glob
 import os
 import queue
@@ -14,8 +16,8 @@ from pathlib import Path
 import cv2
 
 from common.features import ImageError, check_image_file, quietly, read_image_file
-from common.messages import EndOfStream, Frame, FrameDropped, MessageError, StageRestarted, decode
-from stages.node import Node, NodeSpec, log, stage_main
+from common.messages import EndOfStream, Frame, FrameDropped, MatchesMsg, MessageError, StageRestarted, decode
+from stages.node import LiveSet, Node, NodeSpec, log, stage_main
 
 IMAGE_SUFFIXES = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
 EXTERNAL = "external"  # no source process: frames come from outside the graph (``moped replay``)
@@ -116,22 +118,41 @@ def frames(spec: str):
 
 
 class FrameWindow:
-    """The frames in flight (sent, no result yet), bounded by the source's ``queue_size``.
+    """The frames in flight (sent, no result yet), bounded by the source's ``queue_size``, and where each went.
 
-    A frame leaves the window when its Detections or FrameDropped arrive. When the launcher restarts a
-    stage (StageRestarted), the frames in flight may have died with it: each is sent again (a duplicate
-    result is harmless: the sink prints a frame once), up to ``RETRIES`` times, so that a frame that kills
-    a stage cannot kill it for ever; a frame caught by one more restart, or with no result after
-    ``timeout_s``, is reported dropped with the reason. Nothing is lost silently.
+    The source is the front scheduler: each frame goes to the live extraction process and names the live
+    matching process (``LiveSet``) with the fewest frames outstanding (sent to it, no matches yet), so a faster
+    process, or one on a faster machine, gets more. A frame leaves the window when its Detections or
+    FrameDropped arrive. It is sent again when a process that held it before its matches leaves (its token
+    goes: it died, was killed, left with Ctrl-C or lost its link), and when the launcher restarts a
+    stage (StageRestarted), whose frames in flight may have died with it (a duplicate result is harmless: the
+    sink prints a frame once). That happens up to ``RETRIES`` times, so that a frame that kills a stage
+    cannot kill it for ever; a frame caught once more, or with no result after ``timeout_s``, is reported
+    dropped with the reason. Nothing is lost silently.
     """
 
     RETRIES = 2
 
-    def __init__(self, node: Node, extractors: int, size: int, timeout_s: float):
-        self.node, self.extractors, self.size, self.timeout_s = node, extractors, size, timeout_s
+    def __init__(self, node: Node, size: int, timeout_s: float):
+        self.node, self.size, self.timeout_s = node, size, timeout_s
         self.inflight: dict[int, list] = {}  # frame id -> [Frame or None (cannot be sent again), sent at, sends]
+        self.assigned: dict[int, tuple[str, str]] = {}  # frame id -> (extraction, matching process), until matched
         self._events: list[StageRestarted] = []
         self._cv = threading.Condition()
+        self.extractors = LiveSet(node, "extraction", self._on_leave)
+        self.matchers = LiveSet(node, "matching", self._on_leave)
+
+    def _on_leave(self, process: str) -> None:
+        with self._cv:
+            self._cv.notify_all()
+
+    def on_matches(self, sample) -> None:
+        try:
+            frame_id = self.node.decode(sample.payload.to_bytes(), str(sample.key_expr), MatchesMsg).frame_id
+        except MessageError:
+            return  # the stages that consume matches log it
+        with self._cv:
+            self.assigned.pop(frame_id, None)
 
     def on_done(self, sample) -> None:
         try:
@@ -140,6 +161,7 @@ class FrameWindow:
             return
         with self._cv:
             self.inflight.pop(frame_id, None)
+            self.assigned.pop(frame_id, None)
             self._cv.notify_all()
 
     def on_restarted(self, sample) -> None:
@@ -152,14 +174,37 @@ class FrameWindow:
             self._events.append(event)
             self._cv.notify_all()
 
+    def _least_outstanding(self, live: set[str], slot: int) -> str:
+        load = collections.Counter(where[slot] for where in self.assigned.values())
+        return min(sorted(live), key=lambda process: load[process])
+
     def send(self, frame: Frame, sends: int = 1) -> None:
+        """Send ``frame`` to the least loaded extraction process, naming the least loaded matching process;
+        while either stage has no live process, wait (saying so once)."""
+        said = False
+        while self.node.running:
+            extractors, matchers = self.extractors.ids(), self.matchers.ids()
+            if extractors and matchers:
+                break
+            if not said:
+                missing = " and ".join(s for s, live in (("extraction", extractors), ("matching", matchers))
+                                       if not live)
+                log(self.node.spec.node, f"frame {frame.frame_id}: no live {missing} process: frames wait")
+                said = True
+            time.sleep(0.05)
+        else:
+            return
         with self._cv:
+            extractor, matcher = self._least_outstanding(extractors, 0), self._least_outstanding(matchers, 1)
             self.inflight[frame.frame_id] = [frame, time.time(), sends]
-        self.node.put(self.node.topics.frames(frame.frame_id % self.extractors), frame)
+            self.assigned[frame.frame_id] = (extractor, matcher)
+        frame.matcher = matcher
+        self.node.put(self.node.topics.frames(extractor), frame)
 
     def drop(self, frame_id: int, name: str, reason: str) -> None:
         with self._cv:
             self.inflight.pop(frame_id, None)
+            self.assigned.pop(frame_id, None)
         self.node.put(self.node.topics.dropped, FrameDropped(frame_id, name, "source", reason))
 
     def expect(self, frame_id: int) -> None:
@@ -175,6 +220,7 @@ class FrameWindow:
             stale = [(fid, e[0]) for fid, e in self.inflight.items() if now - e[1] > self.timeout_s]
         for fid, frame in stale:
             self.drop(fid, frame.name if frame else "", f"no result within {self.timeout_s:g} s")
+        self._send_orphans()
         for event in events:
             with self._cv:
                 caught = sorted(self.inflight.items())
@@ -190,6 +236,30 @@ class FrameWindow:
             if caught:
                 log(self.node.spec.node, f"{event.node} restarted: {again} frames in flight sent again, "
                                          f"{len(caught) - again} dropped")
+
+    def _send_orphans(self) -> None:
+        """Send again the frames whose extraction or matching process is no longer live, before their matches."""
+        extractors, matchers = self.extractors.ids(), self.matchers.ids()
+        with self._cv:
+            orphans = [(fid, ex if ex not in extractors else ma) for fid, (ex, ma) in self.assigned.items()
+                       if ex not in extractors or ma not in matchers]
+            for fid, _ in orphans:
+                del self.assigned[fid]
+        gone: dict[str, list[int]] = {}
+        for fid, process in orphans:
+            with self._cv:
+                entry = self.inflight.get(fid)
+            if entry is None:
+                continue
+            frame, _, sends = entry
+            if frame is None or sends > self.RETRIES:
+                self.drop(fid, frame.name if frame else "", f"in flight when {process} left, after {sends - 1} "
+                                                            f"retries")
+            else:
+                self.send(frame, sends + 1)
+                gone.setdefault(process, []).append(fid)
+        for process, fids in gone.items():
+            log(self.node.spec.node, f"{process} left: frames {', '.join(map(str, fids))} sent again")
 
     def wait(self, until) -> None:
         """Wait, acting on restarts and timeouts, until ``until()`` holds (or the node stops)."""
@@ -245,14 +315,37 @@ def read_frames(spec: NodeSpec, mailbox: queue.Queue, live: bool, window: FrameW
         mailbox.put(frame_id)  # end of input: how many frame ids were produced
 
 
+def relay_frames(node: Node, window: FrameWindow) -> None:
+    """Send on the frames published from outside the graph on ``input/frames`` (``moped replay``, a user's
+    own publisher), with the publisher's frame ids, like the source's own; until stopped."""
+    node.subscribe(node.topics.ingress, Frame)
+    while node.running:
+        window.wait(window.has_room)
+        item = node.inbox.get(timeout=0.2)
+        if item is None:
+            continue
+        topic, data, expect = item
+        try:
+            frame = node.decode(data, topic, expect)
+        except MessageError as exc:
+            log(node.spec.node, f"dropped a message: {exc}")
+            continue
+        window.send(frame)
+
+
 def run(spec: NodeSpec) -> None:
     node = Node(spec)
     live = spec.options["source"].startswith("camera:") or bool(spec.options.get("live_fps"))
-    window = FrameWindow(node, spec.replicas.get("extraction", 1), spec.queue_size,
-                         float(spec.options.get("frame_timeout_s", 60.0)))
+    window = FrameWindow(node, spec.queue_size, float(spec.options.get("frame_timeout_s", 60.0)))
     for key in (node.topics.detections, node.topics.dropped):
         node.session.declare_subscriber(key, window.on_done)
+    node.session.declare_subscriber(node.topics.matches, window.on_matches)
     node.session.declare_subscriber(node.topics.restarted, window.on_restarted)
+    if spec.options["source"] == EXTERNAL:
+        node.announce()
+        relay_frames(node, window)
+        node.close()
+        return
     resume = spec.options.get("resume") or {}
     if live:
         done = set(resume.get("done", []))

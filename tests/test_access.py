@@ -69,9 +69,9 @@ def test_only_configured_users_can_publish_frames_or_receive_results(tmp_path):
         session.declare_subscriber("moped/detections", on_detections)
         launch.wait_ready()
         graph = graph_info(session)
-        intruder.put("moped/frames/0", encode(Frame(len(images), "intruder.png", "png", images[0].read_bytes())))
+        intruder.put("moped/input/frames", encode(Frame(len(images), "intruder.png", "png", images[0].read_bytes())))
         for i, path in enumerate(images):
-            session.put("moped/frames/0", encode(Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
+            session.put("moped/input/frames", encode(Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
                                                  graph.database_hash))
         assert all_in.wait(120), "".join(launch.stderr)
         session.put("moped/control/end", encode(EndOfStream(len(images)), graph.run_id, graph.database_hash))
@@ -79,7 +79,7 @@ def test_only_configured_users_can_publish_frames_or_receive_results(tmp_path):
     finally:
         session.close()
         intruder.close()
-    assert overheard == ["moped/frames/0"]  # its own frame only (zenoh delivers a session's puts locally)
+    assert overheard == ["moped/input/frames"]  # its own frame only (zenoh delivers a session's puts locally)
     assert_same(printed, in_process(demo.models, demo.camera, images))
     assert sorted(results) == list(range(len(images)))
     assert not any("error" in line for line in launch.stderr), "".join(launch.stderr)

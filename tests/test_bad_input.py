@@ -46,6 +46,7 @@ _A = rng.random((4, 2), dtype=np.float32)
 # A well-formed message for each kind of topic (truncated, or sent with a schema version from the future).
 SAMPLES = {
     "frames": Frame(900, "x.png", "png", b"\x89PNG\r\n\x1a\n" + bytes(40)),
+    "input": Frame(900, "x.png", "png", b"\x89PNG\r\n\x1a\n" + bytes(40)),
     "features": FeaturesMsg(900, "x.png", _A, np.zeros((4, 128), np.uint8)),
     "matches": MatchesMsg(900, "x.png", np.arange(4, dtype=np.int32), np.arange(4, dtype=np.int64),
                           np.zeros(4, np.int32), _A, rng.random((4, 3), dtype=np.float32)),
@@ -66,7 +67,8 @@ def graph_topics() -> dict[str, list[str]]:
     flow = yaml.safe_load(DEFAULT_DATAFLOW.read_text())
     replicas = {n["id"]: n.get("replicas", 1) for n in flow["nodes"]}
     workers = {p: [p if replicas[p] == 1 else f"{p}.{r}" for r in range(replicas[p])] for p in ("coarse", "fine")}
-    readers = {TOPICS.frames(0): ["extraction"], TOPICS.features(0): ["matching"],
+    readers = {TOPICS.ingress: ["source"], TOPICS.frames("extraction"): ["extraction"],
+               TOPICS.features("matching"): ["matching"],
                TOPICS.matches: ["clustering", "merging", "filtering"],
                TOPICS.plan("coarse"): ["merging"], TOPICS.plan("fine"): ["filtering"],
                TOPICS.hypotheses("coarse"): ["merging"], TOPICS.hypotheses("fine"): ["filtering"],
@@ -181,7 +183,7 @@ def test_garbage_on_every_topic_and_bad_frames_give_one_line_each_and_the_graph_
         for frame in frames:
             with cond:
                 assert cond.wait_for(lambda: frame.frame_id - len(finished) < 4, 60), "graph stalled"
-            put(TOPICS.frames(0), encode(frame, graph.run_id, graph.database_hash))
+            put(TOPICS.ingress, encode(frame, graph.run_id, graph.database_hash))
 
     try:
         session.declare_subscriber(TOPICS.detections, on_result)

@@ -79,7 +79,7 @@ def test_every_message_of_a_104_frame_run_at_full_speed_is_recorded(tmp_path, ca
     reader = RecordingReader(out)
     counts = Counter(r.topic for r in reader)
     assert reader.chunks > 1 and reader.compression == {"zstd"} and not reader.truncated
-    for topic in ("frames/0", "features/0", "matches", "plan/coarse", "plan/fine", "detections"):
+    for topic in ("frames/extraction", "features/matching", "matches", "plan/coarse", "plan/fine", "detections"):
         assert counts[f"moped/{topic}"] == n, topic
     assert counts["moped/control/end"] == 1
     for pass_name in ("coarse", "fine"):  # one Work and one Hypotheses per worker a plan gave clusters to
@@ -95,7 +95,7 @@ def test_every_message_of_a_104_frame_run_at_full_speed_is_recorded(tmp_path, ca
             assert r.publish_ns == round(decode(r.data).sent_at * 1e9) <= r.log_ns
     assert main(["trace", "info", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "moped/frames/0" in text and "complete" in text
+    assert "moped/frames/extraction" in text and "complete" in text
     for stage in ("extract", "match", "cluster", "coarse", "merge", "fine", "filter", "end-to-end"):
         assert any(line.split()[:2] == [stage, str(n)] for line in text.splitlines()), stage
 
@@ -145,7 +145,7 @@ def test_a_recorder_killed_mid_run_leaves_every_complete_chunk_readable(tmp_path
         except Exception:
             pass
     assert [(r.topic, r.log_ns, r.data) for r in ours] == theirs
-    frame_ids = [decode(r.data).frame_id for r in ours if r.topic == "moped/frames/0"]
+    frame_ids = [decode(r.data).frame_id for r in ours if r.topic == "moped/frames/extraction"]
     assert frame_ids and frame_ids == list(range(frame_ids[0], frame_ids[0] + len(frame_ids)))
     assert 0 < len([r for r in ours if r.topic == "moped/detections"]) < 104
     assert all(decode(r.data) is not None for r in ours if r.encoding == MSGPACK)

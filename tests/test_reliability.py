@@ -72,7 +72,7 @@ def external_graph():
 def send_frames(session, graph, images):
     """The images as frames 0.. of an external-source graph, then its end of stream, stamped for ``graph``."""
     for i, path in enumerate(images):
-        put(session, "moped/frames/0", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
+        put(session, "moped/input/frames", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
             graph.database_hash)
     put(session, "moped/control/end", EndOfStream(len(images)), graph.run_id, graph.database_hash)
 
