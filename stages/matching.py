@@ -10,10 +10,13 @@ from stages.node import Node, NodeSpec, stage_main
 
 
 def run(spec: NodeSpec) -> None:
-    node = Node(spec)  # first: a process attached from outside takes its config and database from the graph
+    # A stage the launcher started checks its database before it connects; one attached from outside (no
+    # models) connects first and takes its database and configuration from the graph (stages.serving).
+    node = None if spec.models else Node(spec)
+    db = spec.model_database(node.session if node else None)
     config = spec.detector_config()
-    db = spec.model_database(node.session)
     index = MatchIndex(db, config.matching)
+    node = node or Node(spec)
     process = spec.options.get("worker_id", spec.node)
     node.subscribe(node.topics.features(process), FeaturesMsg)
     node.announce()

@@ -272,6 +272,8 @@ class Node:
         a run that has ended."""
         while self.running:
             time.sleep(self.FOLLOW_S)
+            if not self.running:  # stopped (its session closed, or closing) meanwhile
+                return
             try:
                 info = graph_info(self.session, self.spec.prefix, wait_s=1.0)
             except ConnectError:

@@ -3,8 +3,11 @@ for real: a running graph, a client session on loopback with an empty cache, no 
 from __future__ import annotations
 
 import io
+import json
 import os
 import signal
+import subprocess
+import sys
 import tarfile
 
 import numpy as np
@@ -22,7 +25,7 @@ from launcher.demo import ensure_demo
 from launcher.graph import DEFAULT_DATAFLOW
 from stages import serving
 from stages.node import ConnectError, JoinError, Node, NodeSpec, session_config
-from test_graph import Launch
+from test_graph import ROOT, Launch, wait_for_tokens
 from test_reliability import DEMO_CAMERA, client
 
 SET = ("matching.k=5",)
@@ -87,6 +90,9 @@ def graph():
     finally:
         launch.proc.terminate()
         launch.proc.wait(30)
+        launch._reader.join(10)
+        launch.proc.stdout.close()
+        launch.proc.stderr.close()
 
 
 @pytest.fixture
@@ -145,10 +151,24 @@ def test_a_stage_joined_from_outside_takes_config_camera_deadlines_and_database_
         assert database_hash(db) == info.database_hash
         assert (empty_cache / "moped-flow" / "databases" / info.database_hash).is_dir()
     finally:
-        node.close()
         node.stop()
+        node.close()
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
+
+
+def test_a_matching_process_started_with_no_files_fetches_the_database_and_goes_live(graph, empty_cache):
+    _, endpoint, session, info = graph
+    spec = {"node": "remote-matching", "stage": "matching", "endpoint": endpoint}  # no run, models, camera
+    proc = subprocess.Popen([sys.executable, "-m", "stages.matching", "--spec", json.dumps(spec)], cwd=ROOT,
+                            env={**os.environ, "XDG_CACHE_HOME": str(empty_cache)}, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for_tokens(session, ["remote-matching"], timeout=30)
+        assert (empty_cache / "moped-flow" / "databases" / info.database_hash).is_dir()
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+    assert proc.returncode in (0, -signal.SIGTERM), err
 
 
 def test_an_unknown_blob_is_one_line_naming_its_key(graph):
