@@ -1,0 +1,1 @@
+"""Example nodes of your own (stages.user_node); see README, Your own nodes."""
