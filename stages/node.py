@@ -282,6 +282,14 @@ class Node:
                 self._rejoin(info)
 
     def _rejoin(self, info) -> None:
+        spec = self.spec
+        if spec.stage in ("extraction", "matching") and (info.database_hash, info.config, info.camera) != \
+                (spec.database, spec.config, spec.camera):
+            # its search index or its SIFT settings are of the old run: it cannot serve this one
+            log(spec.node, f"the graph at {spec.endpoint} is a new run ({info.run_id}) with another model "
+                           f"database, camera or configuration: leaving (start it again to join that one)")
+            self.stop()
+            return
         old = self.topics.alive("")
         self.spec.run, self.spec.database = info.run_id, info.database_hash
         self.topics = Topics(self.spec.prefix, info.run_id)

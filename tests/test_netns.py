@@ -21,7 +21,7 @@ import yaml
 import zenoh
 
 from common.camera import load_camera
-from common.messages import Hypotheses, MessageError, decode
+from common.messages import Hypotheses, MatchesMsg, MessageError, decode
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
 from stages.node import graph_info, session_config
 from test_graph import ROOT, Launch, assert_same, in_process
@@ -234,3 +234,139 @@ def test_a_remote_worker_cut_off_mid_run_has_its_work_reassigned_and_rejoins_whe
     left_frames = [int(line.split("frame ")[1].split(":")[0]) for line in reassigned]
     assert max(again) > max(left_frames), f"no new work after the rejoin\n{diagnostics()}"
     assert rejoined_same_process, f"the remote worker exited instead of reconnecting\n{diagnostics()}"
+
+
+class StageWatch:
+    """The remote processes' tokens (``alive/<run>/worker/<stage>/<id>``) coming and going, and which
+    extraction and matching processes each frame's matches came from."""
+
+    def __init__(self, endpoint: str):
+        self.tokens: list[tuple[float, str, str]] = []      # (time, "PUT" or "DELETE", stage/id)
+        self.matched: list[tuple[float, str, str, int]] = []  # (time, extraction, matching, frame id)
+        self._lock = threading.Lock()
+        self.session = zenoh.open(session_config("client", connect=[endpoint]))
+        run = graph_info(self.session).run_id
+        self._alive = f"moped/alive/{run}/worker/"
+        self.session.liveliness().declare_subscriber(self._alive + "**", self._on_token, history=True)
+        self.session.declare_subscriber("moped/matches", self._on_matches)
+        self.sent: list[float] = []  # when the source sent the remote extraction a frame
+        self.session.declare_subscriber("moped/frames/remote-extraction", lambda _: self.sent.append(time.time()))
+
+    def _on_token(self, sample):
+        kind = "PUT" if sample.kind == zenoh.SampleKind.PUT else "DELETE"
+        with self._lock:
+            self.tokens.append((time.time(), kind, str(sample.key_expr)[len(self._alive):]))
+
+    def _on_matches(self, sample):
+        try:
+            msg = decode(sample.payload.to_bytes(), str(sample.key_expr), MatchesMsg)
+        except MessageError:
+            return
+        with self._lock:
+            self.matched.append((time.time(), msg.by["extraction"], msg.by["matching"], msg.frame_id))
+
+    def live(self, names: list[str], kind: str, after: float) -> bool:
+        with self._lock:
+            return all(any(k == kind and n == name and t >= after for t, k, n in self.tokens) for name in names)
+
+    def by(self, process: str, after: float = 0.0) -> list[int]:
+        with self._lock:
+            return [f for t, e, m, f in self.matched if t >= after and process in (e, m)]
+
+    def close(self):
+        self.session.close()
+
+
+REMOTE = ["extraction/remote-extraction", "matching/remote-matching", "coarse/remote-both", "fine/remote-both"]
+
+
+@needs_real_data
+def test_a_remote_stage_all_with_no_files_gives_in_process_results_loses_no_frame_when_cut_off_and_rejoins(
+        tmp_path, netns_link):
+    link = netns_link
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    images = [frames / f"{r}_{p.name}" for r in range(2 * REPEATS) for p in sorted(IMAGES.glob("*.jpg"))]
+    for path in images:
+        path.symlink_to(IMAGES / path.name.split("_", 1)[1])
+    flow = yaml.safe_load((ROOT / "dataflow.yaml").read_text())
+    next(n for n in flow["nodes"] if n["id"] == "coarse")["replicas"] = 1
+    flow_file = tmp_path / "dataflow.yaml"
+    flow_file.write_text(yaml.safe_dump(flow))
+    # The second host: an empty working directory and an empty cache (no model files, no camera file).
+    remote_home = tmp_path / "remote-host"
+    (remote_home / "cache").mkdir(parents=True)
+    env = {**os.environ, "HOME": str(remote_home), "XDG_CACHE_HOME": str(remote_home / "cache")}
+
+    launch = Launch(str(flow_file), "--models", str(MODELS), "--camera", str(CAMERA),
+                    "--source", f"images:{frames}", "--listen", f"tcp/{link.host_ip}:0")
+    remote = watch = None
+    remote_log = tmp_path / "remote.log"
+    timeline: list[str] = []
+    t0 = time.time()
+
+    def mark(text):
+        timeline.append(f"{time.time() - t0:6.2f} s  {text}")
+
+    def diagnostics():
+        return ("timeline:\n" + "\n".join(timeline) + "\nlauncher stderr:\n" + "".join(launch.stderr) +
+                "\nremote:\n" + (remote_log.read_text() if remote_log.exists() else ""))
+
+    try:
+        endpoint = launch.wait_listening()
+        with open(remote_log, "w") as out:
+            remote = subprocess.Popen(["ip", "netns", "exec", link.ns, sys.executable, "-m", "launcher.cli",
+                                       "worker", "--connect", endpoint, "--stage", "all", "--id", "remote"],
+                                      cwd=remote_home, env=env, stdout=out, stderr=subprocess.STDOUT)
+        watch = StageWatch(endpoint)
+        wait_for("the remote processes' tokens", lambda: watch.live(REMOTE, "PUT", 0), 90, diagnostics)
+        mark("remote extraction, matching and worker live")
+        wait_for("frames through the remote extraction and matching",
+                 lambda: watch.by("remote-extraction") and watch.by("remote-matching"), 60, diagnostics)
+        mark("remote extraction and matching got frames")
+        asked = time.time()
+        wait_for("a frame sent to the remote extraction", lambda: watch.sent and watch.sent[-1] > asked, 60,
+                 diagnostics)
+        cut = time.time()
+        link.cut()  # the remote holds that frame now
+        mark("link cut")
+        wait_for("the remote tokens gone", lambda: watch.live(REMOTE, "DELETE", cut), 20, diagnostics)
+        mark("remote tokens gone")
+        restored = time.time()
+        link.restore()
+        mark("link restored")
+        wait_for("the remote tokens back", lambda: watch.live(REMOTE, "PUT", restored), 30, diagnostics)
+        back = time.time()
+        mark("remote tokens back")
+        wait_for("frames through the rejoined remote", lambda: watch.by("remote-extraction", back), 60, diagnostics)
+        mark("the rejoined remote extraction got frames")
+        results = launch.results()
+        mark("run complete")
+        rejoined_same_processes = remote.poll() is None
+    finally:
+        if watch is not None:
+            watch.close()
+        if remote is not None and remote.poll() is None:
+            remote.send_signal(signal.SIGTERM)
+            try:
+                remote.wait(15)
+            except subprocess.TimeoutExpired:
+                remote.kill()
+                remote.wait()
+        if launch.proc.poll() is None:
+            launch.proc.send_signal(signal.SIGTERM)
+            launch.proc.communicate(timeout=30)
+    print("\n".join(timeline))
+
+    reference = dict(zip(sorted(p.name for p in IMAGES.glob("*.jpg")),
+                         in_process(MODELS, load_camera(CAMERA), sorted(IMAGES.glob("*.jpg")))))
+    assert [r["image"] for r in results] == [str(p) for p in images]  # no frame lost, none dropped
+    assert_same(results, [reference[p.name.split("_", 1)[1]] for p in images])
+    assert any("moped[source]: remote-extraction left: frames " in line for line in launch.stderr), diagnostics()
+    by = [r["by"] for r in results]
+    assert any(b["extraction"] == "remote-extraction" for b in by) and \
+        any(b["matching"] == "remote-matching" for b in by), by
+    assert rejoined_same_processes, f"the remote processes exited instead of reconnecting\n{diagnostics()}"
+    # what the remote matching process used came over zenoh, into its cache
+    assert [p.name for p in remote_home.iterdir()] == ["cache"]
+    assert list((remote_home / "cache").glob("moped-flow/databases/*")), "the remote fetched no database"
