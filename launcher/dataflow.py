@@ -26,7 +26,7 @@ from pathlib import Path
 import zenoh
 
 from common.config import read_yaml
-from common.topics import Topics
+from common.topics import SCALABLE, Topics
 
 # stage -> (its inputs as {name: producing stage/output}, its outputs)
 STAGES: dict[str, tuple[dict[str, str], list[str]]] = {
@@ -40,7 +40,6 @@ STAGES: dict[str, tuple[dict[str, str], list[str]]] = {
     "filtering": ({"matches": "matching/matches", "hypotheses": "fine/hypotheses"}, ["detections"]),
     "sink": ({"detections": "filtering/detections"}, []),
 }
-SCALABLE = {"extraction", "matching", "coarse", "fine"}
 QUEUE_POLICIES = ("backpressure", "drop-oldest")
 TOP_KEYS = {"zenoh", "models", "camera", "config", "nodes"}
 ZENOH_KEYS = {"listen", "prefix", "credentials"}

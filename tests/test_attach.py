@@ -13,10 +13,8 @@ import sys
 import threading
 import time
 
-import zenoh
 
 from common.messages import MatchesMsg, decode
-from launcher.demo import ensure_demo
 from test_graph import ROOT, assert_same, in_process, wait_for_tokens
 from test_reliability import external_graph, printed_results, send_frames
 

@@ -32,7 +32,7 @@ from bench.bench_soak import graph_processes
 from common.camera import Camera
 from common.messages import (ClusterData, DetectionData, Detections, EndOfStream, FeaturesMsg, Frame, FrameDropped,
                              HypothesisData, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode, encode)
-from common.models import load_database, read_model, write_native_model, ModelError
+from common.models import load_database, read_model, ModelError
 from common.topics import Topics
 from launcher.cli import main
 from launcher.demo import ensure_demo
