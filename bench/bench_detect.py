@@ -2,7 +2,7 @@
 
     python -m bench.bench_detect [--repeats N]
 
-Reports SIFT extraction alone against the full detect, the median of each step, and matching time and
+Reports plain OpenCV SIFT and ``extract_features`` against the full detect, timed interleaved per frame, the median of each step, and matching time and
 detections for the four matching modes on the same features. Writes bench/results/detect.md and
 bench/results/detect.png.
 """
@@ -40,15 +40,19 @@ def run(repeats: int) -> str:
     detector = Detector(db, camera, config)
     detector.detect(next(iter(images.values())))  # warm-up (SIFT and FLANN first-call costs)
 
-    sift, full, steps = [], [], collections.defaultdict(list)
+    plain = cv2.SIFT_create()  # the floor of any SIFT pipeline: OpenCV's SIFT with its defaults
+    sift, extract, full, steps = [], [], [], collections.defaultdict(list)
     found = {}
     load_before = os.getloadavg()[0]
     for r in range(repeats):
-        for name, gray in images.items():
+        for name, gray in images.items():  # interleaved per frame: the three see the same machine load
             progress(f"round {r + 1}/{repeats} {name}")
             t0 = time.perf_counter()
-            extract_features(gray, config.extraction, camera)
+            plain.detectAndCompute(gray, None)
             sift.append((time.perf_counter() - t0) * 1000)
+            t0 = time.perf_counter()
+            extract_features(gray, config.extraction, camera)
+            extract.append((time.perf_counter() - t0) * 1000)
             t0 = time.perf_counter()
             result = detector.detect(gray)
             full.append((time.perf_counter() - t0) * 1000)
@@ -77,7 +81,7 @@ def run(repeats: int) -> str:
             same += objects == found[name]
         modes[mode] = (median(times), statistics.mean(counts), same)
 
-    sift_ms, full_ms = median(sift), median(full)
+    sift_ms, extract_ms, full_ms = median(sift), median(extract), median(full)
     lines = [
         "# In-process detect on the real MOPED frames",
         "",
@@ -88,11 +92,14 @@ def run(repeats: int) -> str:
         "",
         "| measure | median ms |",
         "|---|---|",
-        f"| SIFT extraction alone | {sift_ms:.1f} |",
+        f"| plain OpenCV SIFT (`cv2.SIFT_create().detectAndCompute(gray, None)`) | {sift_ms:.1f} |",
+        f"| `extract_features` (SIFT, keypoints to arrays, undistortion) | {extract_ms:.1f} |",
         f"| full detect (7 steps) | {full_ms:.1f} |",
         *[f"| step: {s} | {median(steps[s]):.1f} |" for s in STEPS],
         "",
-        f"Full detect / SIFT alone: **{full_ms / sift_ms:.2f}x** (target <= 1.5x). "
+        f"Full detect / plain OpenCV SIFT: **{full_ms / sift_ms:.2f}x** (target <= 1.5x); full detect / "
+        f"`extract_features`: {full_ms / extract_ms:.2f}x; `extract_features` / plain SIFT: "
+        f"{extract_ms / sift_ms:.2f}x. Each frame is timed three ways in turn, in one run. "
         f"Original C++ MOPED, 2 threads, same machine kind: {ORIGINAL_2_THREADS_S * 1000:.0f} ms per frame: "
         f"this is **{ORIGINAL_2_THREADS_S * 1000 / full_ms:.1f}x** faster (target >= 8x).",
         "",
