@@ -51,6 +51,9 @@ def cmd_bench(args) -> int:
     if args.benchmark == "sfm":
         from .sfm import cmd_sfm
         return cmd_sfm(args)
+    if args.benchmark == "scaling":
+        from .bench_scaling import cmd_scaling
+        return cmd_scaling(args)
     names = list(BENCHMARKS) if args.benchmark == "all" else [args.benchmark]
     out = Path(args.out) if args.out else RESULTS / ("quick" if args.quick else "")
     path = run(names, QUICK if args.quick else FULL, out, args.json, args.quick)
@@ -61,8 +64,9 @@ def cmd_bench(args) -> int:
 
 def add_commands(subparsers) -> None:
     p = subparsers.add_parser("bench", help="the paper's benchmarks (Rotation, Zoom, movies, scalability; 'all'), "
-                                            "accuracy on unseen objects and views ('accuracy'), models from photos ('sfm')")
-    p.add_argument("benchmark", choices=[*BENCHMARKS, "all", "accuracy", "sfm"])
+                                            "accuracy on unseen objects and views ('accuracy'), models from photos ('sfm'), "
+                                            "extraction and matching attached at run time ('scaling')")
+    p.add_argument("benchmark", choices=[*BENCHMARKS, "all", "accuracy", "sfm", "scaling"])
     p.add_argument("--suite", choices=["cards", "objects", "all"], default="all", help="accuracy: which scenes")
     p.add_argument("--seeds", default="held-out",
                    help="accuracy: 'held-out' (1000-1007), 'tuning' (0-7), or e.g. '1000-1015' or '3,5' "
@@ -75,5 +79,7 @@ def add_commands(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="one JSON object per line per measurement")
     p.add_argument("--out", help="folder for REPORT.md, results.json and plots "
                                  "(default bench/results, bench/results/quick with --quick)")
+    from .bench_scaling import add_options as scaling_options
+    scaling_options(p)
     p.set_defaults(func=cmd_bench)
 

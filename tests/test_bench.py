@@ -86,3 +86,17 @@ def test_startup_benchmark_times_a_cold_then_a_warm_matching_process_and_writes_
     assert all(r["cold_s"] > 0 and r["warm_s"] > 0 and r["features"] > 0 for r in result["rows"])
     text = write_report(result, tmp_path).read_text()
     assert "| 3 |" in text and (tmp_path / "startup.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_scaling_benchmark_attached_processes_get_work_and_its_table_has_the_four_configurations(tmp_path):
+    from bench.bench_scaling import CONFIGS, measure, write_report
+    result = measure(frames=6, warmup=4, window=4, data="demo", rounds=1)
+    assert result["dropped"] == [] and result["exit_code"] == 0
+    by = {r["label"][0]: r["by"] for r in result["runs"]}
+    assert "ex2" in by["b"]["extraction"] and "ex2" in by["c"]["extraction"], by
+    assert "ma2" in by["c"]["matching"] and "ma2" in by["d"]["matching"], by
+    assert set(by["a"]["extraction"]) == {"extraction"} and set(by["a"]["matching"]) == {"matching"}, by
+    text = write_report(result, tmp_path).read_text()
+    rows = [line.split(" | ")[0] for line in text.splitlines() if line.startswith("| ") and "**" in line]
+    assert rows == [f"| {label}" for label, *_ in CONFIGS]
+    assert "Where the limit is" in text and (tmp_path / "scaling.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
