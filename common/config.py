@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-MATCHER_MODES = ("moped", "simple", "posesec", "brute", "opencl")
+MATCHER_MODES = ("moped", "simple", "posesec", "brute", "exact", "opencl")
 SEARCH_INDEXES = ("hnsw", "kdtree")
 
 
@@ -44,8 +44,9 @@ class MatchingConfig:
     """Feature matching (paper section V-B).
 
     ``mode``: ``moped`` (one index over all models, k-ANN, per-model ratio test), ``simple`` (one index,
-    2-NN), ``posesec`` (one kd-tree per model, 2-NN each), ``brute`` (exact, per model) or ``opencl``
-    (``brute`` on an OpenCL device: ``opencl_device`` is an index or a name substring, empty for the first
+    2-NN), ``posesec`` (one kd-tree per model, 2-NN each), ``brute`` (exact 2-NN per model, ratio test per
+    model), ``exact`` (the ``moped`` rule on the exact k-NN of the whole database, numpy) or ``opencl``
+    (``exact`` on an OpenCL device: ``opencl_device`` is an index or a name substring, empty for the first
     GPU, else the first device).
     ``index``: the approximate search behind ``moped`` and ``simple``: ``hnsw`` (a navigable small-world
     graph, faiss; ``hnsw_m`` links per node, ``hnsw_ef_build`` / ``hnsw_ef`` candidates kept while building

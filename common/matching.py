@@ -1,15 +1,19 @@
 """Step 2, feature matching: correspondences between image features and the model database.
 
-Five modes, four as compared in the paper (section V-B, Fig. 5, Table II):
+Six modes, four as compared in the paper (section V-B, Fig. 5, Table II):
 
 - ``moped``: one search index over every model's features, k-ANN; for each model among the k neighbours, the
   ratio test between its two nearest neighbours, or, when only one of the k is of that model, between that
   one and the next neighbour in the list. k = 2 is ``simple``; k = infinity is ``posesec``.
 - ``simple``: one index, 2-NN, ratio test whatever the models of the two neighbours.
 - ``posesec``: one kd-tree per model, 2-NN in each, ratio test per model (POSESEQ's matcher).
-- ``brute``: exact 2-NN per model by dense dot products (the paper's GPU matcher, on the CPU).
-- ``opencl``: the same exact 2-NN per model on an OpenCL device (``common/opencl_matching.py``), the same
-  matches as ``brute``; ``brute`` itself when no OpenCL device is found.
+- ``brute``: exact 2-NN per model by dense dot products, ratio test per model (the paper's GPU matcher, on
+  the CPU).
+- ``exact``: the ``moped`` rule computed exactly: the exact k nearest rows of the whole database (the k best
+  of every model's exact k nearest, by distance then row), then the same per-model ratio test
+  (``moped_ratio_test``).
+- ``opencl``: ``exact`` on an OpenCL device (``common/opencl_matching.py``): the same neighbours bit for bit,
+  so the same matches; ``exact`` itself when no OpenCL device is found.
 
 The index behind ``moped`` and ``simple`` is an HNSW graph (faiss) by default, or the paper's randomised
 kd-trees (FLANN, ``matching.index=kdtree``): in less than half the time the graph finds the exact nearest
@@ -76,7 +80,7 @@ class MatchIndex:
         elif config.mode == "posesec":
             self._trees = [self._build(db.descriptors[a:b]) if b - a >= 2 else None
                            for a, b in zip(db.offsets[:-1], db.offsets[1:])]
-        elif config.mode in ("brute", "opencl"):
+        elif config.mode in ("brute", "exact", "opencl"):
             self._rows, self._inv_rows = integer_rows(_database_rows(db))
             self._opencl = None
             if config.mode == "opencl":
@@ -124,10 +128,28 @@ class MatchIndex:
 
     def two_nearest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``exact_two_nearest`` of uint8 ``queries``, on the OpenCL device when there is one."""
+        return self.nearest_per_model(queries, 2, min_rows=2)
+
+    def nearest_per_model(self, queries: np.ndarray, n: int, min_rows: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """``exact_nearest_per_model`` of uint8 ``queries`` (Q, M, n), on the OpenCL device when there is one;
+        models with fewer than ``min_rows`` rows give -1 / inf throughout."""
         queries, inv_queries = integer_rows(queries)
         if self._opencl is not None:
-            return self._opencl.two_nearest(queries, inv_queries)
-        return exact_two_nearest(queries, inv_queries, self._rows, self._inv_rows, self.db.offsets)
+            rows, dists = self._opencl.nearest(queries, inv_queries, n)
+        else:
+            rows, dists = exact_nearest_per_model(queries, inv_queries, self._rows, self._inv_rows,
+                                                  self.db.offsets, n)
+        small = np.diff(self.db.offsets) < min_rows
+        if small.any():
+            rows[:, small] = -1
+            dists[:, small] = np.inf
+        return rows, dists
+
+    def exact_knn(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The exact k nearest database rows (Q, k) of uint8 ``queries`` and their squared distances, sorted
+        by (distance, row), as ``knn`` returns them: ``global_top_k`` of every model's exact k nearest."""
+        k = min(k, len(self.db.descriptors))
+        return global_top_k(*self.nearest_per_model(queries, k), k)
 
 
 _GRAPHS: dict[tuple, "faiss.IndexHNSWSQ"] = {}
@@ -212,29 +234,36 @@ def _ratio_pass(d1: np.ndarray, d2: np.ndarray, ratio: float) -> np.ndarray:
     return d1 < ratio * d2
 
 
-def _match_moped(index: MatchIndex, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """k-ANN with the per-model ratio test (the paper's MOPED matcher).
+def _match_moped(index: MatchIndex, descriptors: np.ndarray, k: int, exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """k-ANN with the per-model ratio test (the paper's MOPED matcher); ``exact``: the exact k-NN instead."""
+    rows, dists = (index.exact_knn if exact else index.knn)(descriptors, k)
+    return moped_ratio_test(index.db, index.config, rows, dists)
+
+
+def moped_ratio_test(db: ModelDatabase, config: MatchingConfig, rows: np.ndarray,
+                     dists: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ``moped`` rule on each query's k neighbours ``rows`` (Q, k, -1 where none) sorted by their
+    squared distances ``dists``: the matches' query indices and database rows.
 
     For each model among a query's k neighbours, its nearest is tested against the next neighbour that is
     a *different point*: of the same model where there is one, else of any model. Neighbours of the same
     model within ``same_point_m`` of the nearest's point are the same point seen again (another SIFT
     orientation, or another of the views a builder simulates) and are no evidence of ambiguity. When
     only such repeats follow, the last of them bounds the distance of any different point from below."""
-    rows, dists = index.knn(descriptors, k)
     k = rows.shape[1]
     if k < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     valid = rows >= 0
-    models = np.where(valid, index.db.model_of_row[np.clip(rows, 0, None)], -1).astype(np.int64)
+    models = np.where(valid, db.model_of_row[np.clip(rows, 0, None)], -1).astype(np.int64)
     # The first (nearest) neighbour of each model in each query's list.
     first = valid.copy()
     for j in range(1, k):
         first[:, j] &= np.all(models[:, :j] != models[:, j:j + 1], axis=1)
     qi, pos = np.nonzero(first)
-    points = index.db.points
+    points = db.points
     own = points[rows[qi, pos]]
     same_model, any_model, repeat = (np.full(len(qi), k) for _ in range(3))
-    eps_sq = index.config.same_point_m ** 2
+    eps_sq = config.same_point_m ** 2
     for j in range(1, k):
         after = (j > pos) & valid[qi, j]
         same = after & (models[qi, j] == models[qi, pos])
@@ -246,7 +275,7 @@ def _match_moped(index: MatchIndex, descriptors: np.ndarray, k: int) -> tuple[np
     second = np.where(same_model < k, same_model, np.where(any_model < k, any_model, repeat))
     ok = second < k
     qi, pos, second = qi[ok], pos[ok], second[ok]
-    ok = _ratio_pass(dists[qi, pos], dists[qi, second], index.config.ratio)
+    ok = _ratio_pass(dists[qi, pos], dists[qi, second], config.ratio)
     return qi[ok], rows[qi[ok], pos[ok]]
 
 
@@ -287,16 +316,28 @@ def integer_rows(descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def exact_two_nearest(queries: np.ndarray, inv_queries: np.ndarray, rows: np.ndarray, inv_rows: np.ndarray,
                       offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact two nearest rows and squared distances of every model, for every query: (Q, M, 2) each.
+    ``exact_nearest_per_model`` with n = 2, but rows are -1 (distances inf) for models with fewer than two."""
+    best_rows, best_d = exact_nearest_per_model(queries, inv_queries, rows, inv_rows, offsets, 2)
+    small = np.diff(offsets) < 2
+    best_rows[:, small] = -1
+    best_d[:, small] = np.inf
+    return best_rows, best_d
+
+
+def exact_nearest_per_model(queries: np.ndarray, inv_queries: np.ndarray, rows: np.ndarray, inv_rows: np.ndarray,
+                            offsets: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ``n`` nearest rows and squared distances of every model, for every query: (Q, M, n) each, each
+    model's sorted by (distance, row); a model of fewer than ``n`` rows leaves the rest -1 (distances inf).
 
     Rows and queries are ``integer_rows``: their float32 dot products are exact integers (< 2^24), and the
     distance between the unit vectors, |q/|q| - d/|d||^2 = 2 - 2 ((q.d x 1/|q|) x 1/|d|), is rounded in that
     order, as the OpenCL kernel does, so both give the same bits. Ties go to the lower row.
-    Rows are -1 (distances inf) for models with fewer than two rows. Queries go in chunks of 16M distances.
+    Queries go in chunks of 16M distances.
     """
     nq, nm = len(queries), len(offsets) - 1
     chunk = max(1, (1 << 24) // max(1, len(rows)))
-    best_rows = np.full((nq, nm, 2), -1, np.int64)
-    best_d = np.full((nq, nm, 2), np.inf, np.float32)
+    best_rows = np.full((nq, nm, n), -1, np.int64)
+    best_d = np.full((nq, nm, n), np.inf, np.float32)
     for q0 in range(0, nq, chunk):
         d2 = queries[q0:q0 + chunk] @ rows.T
         d2 *= inv_queries[q0:q0 + chunk, None]
@@ -306,17 +347,25 @@ def exact_two_nearest(queries: np.ndarray, inv_queries: np.ndarray, rows: np.nda
         np.maximum(d2, 0.0, out=d2)
         at = np.arange(len(d2))
         for m, (a, b) in enumerate(zip(offsets[:-1], offsets[1:])):
-            if b - a < 2:
-                continue
             part = d2[:, a:b]
-            first = np.argmin(part, axis=1)
-            best_d[q0:q0 + chunk, m, 0] = part[at, first]
-            part[at, first] = np.inf
-            second = np.argmin(part, axis=1)
-            best_d[q0:q0 + chunk, m, 1] = part[at, second]
-            best_rows[q0:q0 + chunk, m, 0] = first + a
-            best_rows[q0:q0 + chunk, m, 1] = second + a
+            for j in range(min(n, b - a)):  # argmin takes the first of equal values: ties to the lower row
+                nearest = np.argmin(part, axis=1)
+                best_d[q0:q0 + chunk, m, j] = part[at, nearest]
+                best_rows[q0:q0 + chunk, m, j] = nearest + a
+                part[at, nearest] = np.inf
     return best_rows, best_d
+
+
+def global_top_k(rows: np.ndarray, dists: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k best (Q, k) of per-model lists ``rows``, ``dists`` (Q, M, n), by (distance, row), -1 / inf last.
+
+    With n >= k these are the exact k nearest rows of the whole database: a row among them has fewer than k
+    rows before it, so fewer than k of its own model, and is in its model's list."""
+    nq = rows.shape[0]
+    rows, dists = rows.reshape(nq, -1), dists.reshape(nq, -1)
+    key_rows = np.where(rows >= 0, rows, np.iinfo(np.int64).max)
+    order = np.lexsort((key_rows, dists), axis=1)[:, :k]
+    return np.take_along_axis(rows, order, axis=1), np.take_along_axis(dists, order, axis=1)
 
 
 def _match_brute(index: MatchIndex, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -335,11 +384,13 @@ def match_features(features: Features, index: MatchIndex) -> Matches:
     mode = index.config.mode
     if mode == "moped":
         qi, rows = _match_moped(index, features.descriptors, index.config.k)
+    elif mode in ("exact", "opencl"):
+        qi, rows = _match_moped(index, features.descriptors, index.config.k, exact=True)
     elif mode == "simple":
         qi, rows = _match_simple(index, features.descriptors)
     elif mode == "posesec":
         qi, rows = _match_posesec(index, features.descriptors)
-    elif mode in ("brute", "opencl"):
+    elif mode == "brute":
         qi, rows = _match_brute(index, features.descriptors)
     else:
         raise ValueError(f"unknown matcher mode '{mode}'")

@@ -1,16 +1,22 @@
-"""The paper's GPU matcher on OpenCL: exact two nearest rows of every model, for every query feature.
+"""Exact matching on OpenCL: the exact ``NB`` nearest rows of every model, for every query feature.
 
-The kernel computes exactly what ``common.matching.exact_two_nearest`` computes in numpy, bit for bit:
+``NB`` = 2 is the paper's GPU matcher (``brute``'s two nearest per model); ``NB`` = k gives the exact global
+k nearest (``exact``, the ``moped`` rule computed exactly: ``common.matching.global_top_k``). One program is
+built per ``NB``, when first asked for.
+
+The kernel computes exactly what ``common.matching.exact_nearest_per_model`` computes in numpy, bit for bit:
 dot products of the uint8 descriptors in float32 are exact integers (every partial sum is below 2^24,
 whatever the order or fusion), and the distance 2 - 2 ((q.d x 1/|q|) x 1/|d|) is formed from them by the
 same correctly rounded float32 operations in the same order (``FP_CONTRACT OFF`` outside the dot products:
-no fused multiply-add there), from the same host-computed inverse norms. Rows are scanned in order and replace a best only when strictly
-nearer, so ties go to the lower row, as numpy's ``argmin`` does.
+no fused multiply-add there), from the same host-computed inverse norms. Rows are scanned in order, and each
+goes into the sorted per-lane list of ``NB`` best at the first place where it is strictly nearer, the rest
+shifting down: ties go to the lower row, as numpy's ``argmin`` does, and a model of fewer than ``NB`` rows
+leaves -1 / inf.
 
 Blocking: one work-item owns ``QB * VW`` queries (``QB`` vectors of ``VW`` lanes, the queries stored
 transposed so that a vector load reads one component of ``VW`` queries) and one model; it walks the
 model's rows ``RD`` at a time, keeping ``QB x RD`` vector accumulators in registers, each database value
-loaded once and broadcast over the lanes, then updates the per-lane best two.
+loaded once and broadcast over the lanes, then updates the per-lane best ``NB``.
 """
 from __future__ import annotations
 
@@ -31,27 +37,30 @@ KERNEL = r"""
    out of line. Vector accesses are aligned: offsets are multiples of QB * VW floats. */
 #define LOAD(p) (*(__global const floatV *)(p))
 
-__kernel void two_nearest(__global const float *qT,      /* 128 x qpad: component k of query q at k * qpad + q */
+__kernel void nearest(__global const float *qT,      /* 128 x qpad: component k of query q at k * qpad + q */
                           __global const float *inv_q,   /* qpad */
                           __global const float *rows,    /* F x 128, exact integers */
                           __global const float *inv_r,   /* F */
                           __global const int *offsets,   /* M + 1 */
                           const int qpad,
-                          __global int *best_rows,       /* M x 2 x qpad */
-                          __global float *best_d)        /* M x 2 x qpad */
+                          __global int *best_rows,       /* M x NB x qpad */
+                          __global float *best_d)        /* M x NB x qpad */
 {
     const int q0 = get_global_id(0) * (QB * VW);
     const int m = get_global_id(1);
     const int start = offsets[m], end = offsets[m + 1];
-    floatV d1[QB], d2[QB], iq[QB];
-    intV r1[QB], r2[QB];
+    floatV bd[QB][NB], iq[QB];
+    intV br[QB][NB];
     #pragma unroll
     for (int b = 0; b < QB; ++b) {
-        d1[b] = d2[b] = (floatV)(INFINITY);
-        r1[b] = r2[b] = (intV)(-1);
+        #pragma unroll
+        for (int i = 0; i < NB; ++i) {
+            bd[b][i] = (floatV)(INFINITY);
+            br[b][i] = (intV)(-1);
+        }
         iq[b] = LOAD(inv_q + q0 + b * VW);
     }
-    if (end - start >= 2) {
+    {
         for (int c0 = start; c0 < end; c0 += RD) {
             floatV acc[QB][RD];
             __global const float *p[RD];
@@ -85,22 +94,30 @@ __kernel void two_nearest(__global const float *qT,      /* 128 x qpad: componen
                     t = t * ir;
                     floatV d = 2.0f - 2.0f * t;
                     d = d < 0.0f ? (floatV)(0.0f) : d;
-                    const intV lt1 = d < d1[b], lt2 = d < d2[b];
-                    d2[b] = lt1 ? d1[b] : (lt2 ? d : d2[b]);
-                    r2[b] = lt1 ? r1[b] : (lt2 ? r : r2[b]);
-                    d1[b] = lt1 ? d : d1[b];
-                    r1[b] = lt1 ? r : r1[b];
+                    /* insertion into the sorted list: lt[i] implies lt[i + 1]; place i takes place
+                       i - 1's entry where d goes before that, d where it goes first at i */
+                    intV lt[NB];
+                    #pragma unroll
+                    for (int i = 0; i < NB; ++i) lt[i] = d < bd[b][i];
+                    #pragma unroll
+                    for (int i = NB - 1; i > 0; --i) {
+                        bd[b][i] = lt[i - 1] ? bd[b][i - 1] : (lt[i] ? d : bd[b][i]);
+                        br[b][i] = lt[i - 1] ? br[b][i - 1] : (lt[i] ? r : br[b][i]);
+                    }
+                    bd[b][0] = lt[0] ? d : bd[b][0];
+                    br[b][0] = lt[0] ? r : br[b][0];
                 }
             }
         }
     }
     #pragma unroll
     for (int b = 0; b < QB; ++b) {
-        const size_t o = (size_t)m * 2 * qpad + q0 + b * VW;
-        *(__global intV *)(best_rows + o) = r1[b];
-        *(__global intV *)(best_rows + o + qpad) = r2[b];
-        *(__global floatV *)(best_d + o) = d1[b];
-        *(__global floatV *)(best_d + o + qpad) = d2[b];
+        #pragma unroll
+        for (int i = 0; i < NB; ++i) {
+            const size_t o = ((size_t)m * NB + i) * qpad + q0 + b * VW;
+            *(__global intV *)(best_rows + o) = br[b][i];
+            *(__global floatV *)(best_d + o) = bd[b][i];
+        }
     }
 }
 """
@@ -161,9 +178,8 @@ class OpenCLMatcher:
         self.context = cl.Context([device])
         self.queue = cl.CommandQueue(self.context)
         kind = "gpu" if device.type & cl.device_type.GPU else "cpu"
-        self.vw, self.qb, rd, self.local_size = BLOCKING[kind]
-        program = cl.Program(self.context, KERNEL).build(options=[f"-DVW={self.vw}", f"-DQB={self.qb}", f"-DRD={rd}"])
-        self.kernel = cl.Kernel(program, "two_nearest")
+        self.vw, self.qb, self.rd, self.local_size = BLOCKING[kind]
+        self._kernels = {}
         self.nmodels = len(offsets) - 1
         flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
         # a buffer may not be empty: pad with one unused row
@@ -171,11 +187,29 @@ class OpenCLMatcher:
             rows if len(rows) else np.zeros((1, 128), np.float32), np.float32))
         self._inv_rows = cl.Buffer(self.context, flags, hostbuf=np.ascontiguousarray(
             inv_rows if len(inv_rows) else np.zeros(1, np.float32), np.float32))
+        self.offsets = np.asarray(offsets)
         self._offsets = cl.Buffer(self.context, flags, hostbuf=offsets.astype(np.int32))
+
+    def kernel(self, nb: int):
+        """The kernel keeping the ``nb`` best per model, its program built on first use."""
+        if nb not in self._kernels:
+            options = [f"-DVW={self.vw}", f"-DQB={self.qb}", f"-DRD={self.rd}", f"-DNB={nb}"]
+            program = self.cl.Program(self.context, KERNEL).build(options=options)
+            self._kernels[nb] = self.cl.Kernel(program, "nearest")
+        return self._kernels[nb]
 
     def two_nearest(self, queries: np.ndarray, inv_queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """As ``exact_two_nearest``: rows (Q, M, 2) int64 (-1 where a model has < 2 rows), squared
         distances (Q, M, 2) float32, for uint8 (or exact-integer float) ``queries``."""
+        rows, dists = self.nearest(queries, inv_queries, 2)
+        small = np.diff(self.offsets) < 2
+        rows[:, small] = -1
+        dists[:, small] = np.inf
+        return rows, dists
+
+    def nearest(self, queries: np.ndarray, inv_queries: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray]:
+        """As ``exact_nearest_per_model``: rows (Q, M, nb) int64 (-1 past a model's rows), squared
+        distances (Q, M, nb) float32, for uint8 (or exact-integer float) ``queries``."""
         cl = self.cl
         nq, step = len(queries), self.vw * self.qb
         qpad = max(step, -(-nq // step) * step)
@@ -186,11 +220,11 @@ class OpenCLMatcher:
         flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
         qT_buf = cl.Buffer(self.context, flags, hostbuf=qT)
         inv_buf = cl.Buffer(self.context, flags, hostbuf=inv)
-        best_rows = np.empty((self.nmodels, 2, qpad), np.int32)
-        best_d = np.empty((self.nmodels, 2, qpad), np.float32)
+        best_rows = np.empty((self.nmodels, nb, qpad), np.int32)
+        best_d = np.empty((self.nmodels, nb, qpad), np.float32)
         rows_buf = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, best_rows.nbytes)
         d_buf = cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY, best_d.nbytes)
-        self.kernel(self.queue, (qpad // step, self.nmodels), self.local_size, qT_buf, inv_buf, self._rows,
+        self.kernel(nb)(self.queue, (qpad // step, self.nmodels), self.local_size, qT_buf, inv_buf, self._rows,
                     self._inv_rows, self._offsets, np.int32(qpad), rows_buf, d_buf)
         cl.enqueue_copy(self.queue, best_rows, rows_buf)
         cl.enqueue_copy(self.queue, best_d, d_buf)
@@ -204,7 +238,7 @@ def opencl_matcher(db: ModelDatabase, config: MatchingConfig, rows: np.ndarray,
     """An ``OpenCLMatcher`` on ``config.opencl_device``, or None after one warning line on stderr."""
     device, reason = choose_device(config.opencl_device)
     if device is None:
-        print(f"moped: warning: {reason}: matching with 'brute' on the CPU instead (identical matches)",
+        print(f"moped: warning: {reason}: matching with 'exact' on the CPU instead (identical matches)",
               file=sys.stderr)
         return None
     return OpenCLMatcher(device, rows, inv_rows, db.offsets)

@@ -119,7 +119,7 @@ def _db_from_rows(rows_per_model):
     return ModelDatabase(models)
 
 
-@pytest.mark.parametrize("mode", ["moped", "simple", "posesec", "brute"])
+@pytest.mark.parametrize("mode", ["moped", "simple", "posesec", "brute", "exact"])
 def test_ratio_test_rejects_an_ambiguous_match_and_keeps_a_distinctive_one(mode):
     rng = np.random.default_rng(2)
     base = rng.uniform(0, 1, (6, 128)).astype(np.float32)
@@ -157,7 +157,7 @@ def test_brute_and_moped_agree_on_clear_matches(cards):
     image = render_scene(CAMERA.K, (640, 480), [CardPlacement(textures[2], 0.2, np.array([0.1, 0.2, 0.0]),
                                                               np.array([0.0, 0.0, 0.5]))], seed=2)
     results = {mode: Detector(db, CAMERA, DetectorConfig().with_overrides({"matching.mode": mode})).detect(image)
-               for mode in ("moped", "simple", "posesec", "brute")}
+               for mode in ("moped", "simple", "posesec", "brute", "exact")}
     for mode, result in results.items():
         assert [o.model for o in result.objects] == ["card2"], mode
         np.testing.assert_allclose(result.objects[0].tvec, results["brute"].objects[0].tvec, atol=1e-3)
