@@ -204,8 +204,10 @@ def _coerce(kind: type, value: Any, name: str) -> Any:
     return out
 
 
-def read_yaml(path, error: type[Exception], label: str):
+def read_yaml(path, error: type[Exception], label: str, documents: bool = False):
     """A YAML file's document (safe loader, no aliases), or ``error`` with one line: ``label``, then the fault.
+    With ``documents``, the list of its non-empty documents (what ``ros2 topic echo`` prints ends each
+    message with ``---``).
 
     Aliases are refused, not bounded: nested ones grow exponentially with their count (72 aliases, eight
     levels of nine, stand for 9^9 strings: the launcher went past 3 GB printing them), and no camera or
@@ -225,6 +227,13 @@ def read_yaml(path, error: type[Exception], label: str):
     except OSError as exc:
         raise error(f"{label}: {exc.strerror or exc}") from None
     try:
+        if documents:
+            found = []
+            while loader.check_data():
+                doc = loader.get_data()
+                if doc is not None:
+                    found.append(doc)
+            return found
         return loader.get_single_data()
     except yaml.YAMLError as exc:
         raise error(f"{label}: not valid YAML ({str(exc).splitlines()[0]})") from None

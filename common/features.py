@@ -139,7 +139,8 @@ def read_image(path, max_pixels: int = ExtractionConfig.max_pixels) -> np.ndarra
 
 def extract_features(gray: np.ndarray, config: ExtractionConfig = ExtractionConfig(),
                      camera: Camera | None = None) -> Features:
-    """SIFT on a grayscale image; keypoints are undistorted with ``camera`` when it has distortion.
+    """SIFT on a grayscale image; keypoints are mapped into ``camera``'s pinhole model when the image needs it
+    (``undistort_points``: its distortion, a stereo raw stream's rectification; a rectified stream's not).
 
     References: D. G. Lowe, "Distinctive image features from scale-invariant keypoints", IJCV 2004.
     """

@@ -4,7 +4,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .camera import Camera
+from .camera import Camera, project_to_image
 from .models import ModelDatabase
 
 _EDGES = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
@@ -21,9 +21,7 @@ def draw_detections(image: np.ndarray, objects, db: ModelDatabase, camera: Camer
     out = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image.copy()
     for obj in objects:
         corners = db.models[db.index(obj.model)].bbox_corners()
-        pts, _ = cv2.projectPoints(corners.astype(np.float64), np.asarray(obj.rvec, np.float64),
-                                   np.asarray(obj.tvec, np.float64), camera.K, camera.dist_coeffs)
-        pts = np.round(pts.reshape(-1, 2)).astype(np.int32)
+        pts = np.round(project_to_image(camera, corners, obj.rvec, obj.tvec)).astype(np.int32)
         colour = _colour(obj.model)
         for a, b in _EDGES:
             cv2.line(out, tuple(pts[a]), tuple(pts[b]), colour, 2, cv2.LINE_AA)

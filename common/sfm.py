@@ -98,7 +98,8 @@ def colmap_params(values) -> str:
 
 def colmap_camera(camera: Camera) -> tuple[str, str]:
     """A calibrated camera as COLMAP's model name and parameters (its pixel centres are at +0.5)."""
-    params = [camera.fx, camera.fy, camera.cx + 0.5, camera.cy + 0.5]
+    fx, fy, cx, cy = camera.raw or (camera.fx, camera.fy, camera.cx, camera.cy)  # the photos' own K
+    params = [fx, fy, cx + 0.5, cy + 0.5]
     if not camera.is_distorted:
         return "PINHOLE", colmap_params(params)
     dist = list(camera.dist) + [0.0] * (8 - len(camera.dist))

@@ -32,16 +32,26 @@ def add_detector_options(p: argparse.ArgumentParser, models_required: bool = Tru
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--camera", help="ROS camera_info YAML file")
     cam.add_argument("--intrinsics", help="fx,fy,cx,cy (no distortion)")
+    add_rectified_option(p)
     p.add_argument("--seed", type=int, default=None, help="RANSAC seed (default 0)")
     p.add_argument("--matcher", choices=MATCHER_MODES, default=None, help="matching mode (default moped)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one configuration value, e.g. --set matching.k=30")
 
 
+def add_rectified_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rectified", action="store_true",
+                   help="the images are the rectified stream (ROS's image_rect): the --camera file's projection "
+                        "matrix P applies, no distortion (as the key rectified: true in the file)")
+
+
 def camera_from_args(args) -> Camera | None:
+    rectified = getattr(args, "rectified", False)
+    if rectified and args.intrinsics:
+        fail("--rectified applies to a --camera file (its projection matrix), not to --intrinsics")
     try:
         if args.camera:
-            return load_camera(args.camera)
+            return load_camera(args.camera, rectified=rectified or None)
         if args.intrinsics:
             return parse_intrinsics(args.intrinsics)
     except CameraError as exc:
