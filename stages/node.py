@@ -99,10 +99,10 @@ CONNECT_WAIT_S = 30.0
 
 
 def check_endpoint(endpoint: str) -> None:
-    """ConnectError unless ``endpoint`` has the form of a zenoh endpoint, e.g. ``tcp/127.0.0.1:7447``."""
+    """ConnectError unless ``endpoint`` has the form of a zenoh endpoint, e.g. ``tcp/127.0.0.1:7450``."""
     if not ENDPOINT.fullmatch(endpoint):
         raise ConnectError(f"--connect '{endpoint}': not a zenoh endpoint (expected PROTO/HOST:PORT, "
-                           f"e.g. tcp/127.0.0.1:7447)")
+                           f"e.g. tcp/127.0.0.1:7450)")
 
 
 def open_client(endpoint: str, credentials: str | None = None, wait_s: float = CONNECT_WAIT_S) -> zenoh.Session:
@@ -367,10 +367,11 @@ class Node:
 class LiveSet:
     """The ids of one scalable stage's live processes (common.topics.SCALABLE), from their liveliness tokens
     ``alive/<run>/worker/<stage>/<id>``. ``on_leave(id)`` is called when a token goes: the process died, was
-    killed, left (Ctrl-C undeclares it at once) or lost its link (the router notices within the lease)."""
+    killed, left (Ctrl-C undeclares it at once) or lost its link (the router notices within the lease);
+    ``on_join(id)`` when one appears."""
 
-    def __init__(self, node: Node, stage: str, on_leave=None):
-        self.stage, self._on_leave = stage, on_leave
+    def __init__(self, node: Node, stage: str, on_leave=None, on_join=None):
+        self.stage, self._on_leave, self._on_join = stage, on_leave, on_join
         self._ids: set[str] = set()
         self._lock = threading.Lock()
         self._sub = node.session.liveliness().declare_subscriber(node.topics.workers_alive(stage), self._on_token,
@@ -379,12 +380,11 @@ class LiveSet:
     def _on_token(self, sample: zenoh.Sample) -> None:
         process = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._ids.add(process)
-                return
-            self._ids.discard(process)
-        if self._on_leave is not None:
-            self._on_leave(process)
+            joined = sample.kind == zenoh.SampleKind.PUT
+            (self._ids.add if joined else self._ids.discard)(process)
+        callback = self._on_join if joined else self._on_leave
+        if callback is not None:
+            callback(process)
 
     def ids(self) -> set[str]:
         with self._lock:
@@ -409,7 +409,8 @@ class WorkerPool:
         self.outstanding: dict[tuple, tuple[Work, float]] = {}  # (frame, worker, cluster ids) -> (work, sent at)
         self._lock = threading.Lock()
         self._results = node.session.declare_subscriber(node.topics.hypotheses(pass_name), self._on_result)
-        self.live = LiveSet(node, pass_name, self._on_leave)
+        self.waiting: list[Work] = []  # work orphaned while no worker of the pass was live
+        self.live = LiveSet(node, pass_name, self._on_leave, self._on_join)
         threading.Thread(target=self._watch_deadlines, daemon=True).start()
 
     def _on_result(self, sample: zenoh.Sample) -> None:
@@ -428,6 +429,13 @@ class WorkerPool:
         if orphaned:  # not on zenoh's delivery thread: waiting for a live worker must not block it
             threading.Thread(target=self._reassign, args=(worker, orphaned, "left"), daemon=True).start()
 
+    def _on_join(self, worker: str) -> None:
+        with self._lock:
+            waiting, self.waiting = self.waiting, []
+        if waiting:  # not on zenoh's delivery thread
+            threading.Thread(target=self._reassign, args=(None, waiting, f"waited for a worker ({worker} joined)"),
+                             daemon=True).start()
+
     def _watch_deadlines(self) -> None:
         while self.node.running:
             time.sleep(min(0.2, self.deadline_s / 4))
@@ -441,17 +449,25 @@ class WorkerPool:
             for worker, orphaned in by_worker.items():
                 self._reassign(worker, orphaned, f"gave no result in {self.deadline_s:g} s")
 
-    def _reassign(self, gone: str, orphaned: list, why: str) -> None:
-        for work in orphaned:
-            workers = [w for w in self.workers() if w != gone] or self.workers()
-            if not self.node.running:  # the graph is stopping: its workers leave with it
-                return
+    def _reassign(self, gone: str | None, orphaned: list, why: str) -> None:
+        """Dispatch ``orphaned`` work (of worker ``gone``, or work that waited) to the other live workers; with
+        none live, it waits (``waiting``) and goes to the next worker whose token appears."""
+        if not self.node.running:  # the graph is stopping: its workers leave with it
+            return
+        said = f"worker {gone} {why}" if gone else why
+        for i, work in enumerate(orphaned):
+            workers = [w for w in self.workers(wait_s=0) if w != gone] or self.workers(wait_s=0)
             if not workers:
-                log(self.node.spec.node, f"frame {work.frame_id}: worker {gone} {why} and no {self.pass_name} "
-                                         f"worker is live: {len(work.clusters)} clusters wait")
+                with self._lock:
+                    self.waiting.extend(orphaned[i:])
+                log(self.node.spec.node, f"frame {work.frame_id}: {said} and no {self.pass_name} worker is live: "
+                                         f"{sum(len(w.clusters) for w in orphaned[i:])} clusters wait for one")
+                joined = self.live.ids()
+                if joined:  # one joined meanwhile, before its arrival could see them waiting
+                    self._on_join(min(joined))
                 return
             plan = assign_clusters([len(c.idx) for c in work.clusters], workers)
-            log(self.node.spec.node, f"frame {work.frame_id}: worker {gone} {why}; {len(work.clusters)} "
+            log(self.node.spec.node, f"frame {work.frame_id}: {said}; {len(work.clusters)} "
                                      f"{self.pass_name} clusters reassigned to {', '.join(w for w in plan if plan[w])}")
             for worker, idx in plan.items():
                 if idx:

@@ -105,6 +105,22 @@ def test_a_hung_worker_with_a_live_token_has_its_clusters_reassigned_after_the_d
     assert late and all("reassigned to coarse.1" in line for line in late), "".join(launch.stderr)
 
 
+def test_the_clusters_of_the_only_worker_killed_wait_for_its_restart_and_every_frame_completes(tmp_path):
+    demo = ensure_demo()
+    (tmp_path / "in").mkdir()
+    images = repeated(sorted(demo.images.iterdir()), 2, tmp_path / "in")
+    launch = Launch(dataflow_with(tmp_path, coarse={"replicas": 1}), "--models", str(demo.models),
+                    "--intrinsics", "700,700,320,240", "--source", f"images:{tmp_path / 'in'}")
+    # No other coarse worker: its unanswered clusters wait, and go to the restarted worker when it joins.
+    results = results_with_worker_signalled(launch, "coarse", signal.SIGKILL)
+    assert_same(results, in_process(demo.models, demo.camera, images))
+    stderr = "".join(launch.stderr)
+    assert "worker coarse left and no coarse worker is live" in stderr and "clusters wait for one" in stderr, stderr
+    assert any("waited for a worker (coarse joined)" in line and "reassigned to coarse" in line
+               for line in launch.stderr), stderr
+    assert "dropped" not in stderr, stderr
+
+
 STAGES_IN_TURN = ["extraction", "matching", "clustering", "coarse.0", "merging", "fine", "filtering", "sink",
                   "source"]
 
