@@ -80,6 +80,7 @@ def test_attached_extraction_and_matching_get_work_and_a_killed_or_interrupted_o
     assert_same(results, in_process(demo.models, demo.camera, images))
     by = [(r["by"]["extraction"], r["by"]["matching"]) for r in results]
     assert {"ex2", "extraction"} <= {e for e, _ in by} and {"ma2", "matching"} <= {m for _, m in by}, by
+    print("".join(line for line in launch.stderr if " left: frames " in line), f"{len(results)} frames printed")
     for process in ("ex2", "ma2"):  # each left holding frames, which were sent again at once
         assert f"moped[source]: {process} left: frames " in stderr, stderr
     assert "dropped" not in stderr, stderr
