@@ -5,9 +5,11 @@ Layout of a recording: one channel per topic (and message type) carrying the mes
 = when the recorder received it, publish time = the sending stage's output stamp (``Plan.sent_at`` for
 plans; the log time where a message has no stamps). A payload that is no valid message is still recorded,
 schemaless (``application/octet-stream``). Beside them, Foxglove views (common.foxglove): ``/moped/image``,
-``/moped/annotations``, ``/moped/scene`` and ``/tf``. Chunks are zstd-compressed and finished at least once
-a second, so a recorder killed mid-run leaves every finished chunk readable (``RecordingReader`` reads front
-to back and needs no summary).
+``/moped/camera_calibration``, ``/moped/annotations``, ``/moped/scene``, ``/tf`` (foxglove-sdk's messages,
+protobuf, with the schemas the SDK publishes) and ``/moped/timing`` (JSON), stamped and logged at the frame's
+capture time. Older recordings' JSON views read as they are (``TraceInfo.views``). Chunks are
+zstd-compressed and finished at least once a second, so a recorder killed mid-run leaves every finished
+chunk readable (``RecordingReader`` reads front to back and needs no summary).
 """
 from __future__ import annotations
 
@@ -30,13 +32,16 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from . import foxglove
 from .camera import Camera
-from .messages import (_DTYPES, _NESTED, MESSAGE_TYPES, Detections, Frame, GraphInfo, Hypotheses, MessageError, Plan,
+from .messages import (_DTYPES, _NESTED, MESSAGE_TYPES, GraphInfo, Hypotheses, MessageError, Plan,
                        decode, restamp)
 from .topics import Topics
 
 MSGPACK, RAW, JSON = "msgpack", "application/octet-stream", "json"
 REPLAYABLE = (MSGPACK, RAW)
-IMAGE_TOPIC, ANNOTATIONS_TOPIC, SCENE_TOPIC, TF_TOPIC = "/moped/image", "/moped/annotations", "/moped/scene", "/tf"
+VIEW_TOPICS = foxglove.VIEW_TOPICS
+IMAGE_TOPIC, ANNOTATIONS_TOPIC, SCENE_TOPIC, TF_TOPIC = (foxglove.IMAGE_TOPIC, foxglove.ANNOTATIONS_TOPIC,
+                                                         foxglove.SCENE_TOPIC, foxglove.TF_TOPIC)
+CALIBRATION_TOPIC, TIMING_TOPIC = foxglove.CALIBRATION_TOPIC, foxglove.TIMING_TOPIC
 PIPELINE = ("source", "extract", "match", "cluster", "coarse", "merge", "fine", "filter")
 
 
@@ -96,11 +101,6 @@ def _is_stamp(v) -> bool:
     return isinstance(v, list) and len(v) == 2 and all(isinstance(t, (int, float)) for t in v)
 
 
-def _source_ns(message, log_ns: int) -> int:
-    stamp = message.stamps.get("source")
-    return _seconds_ns(stamp[0]) if _is_stamp(stamp) else log_ns
-
-
 class Recorder:
     """Writes messages to an mcap file. ``models`` (name -> Model) and ``camera`` give the Foxglove boxes;
     without them only the images and the object transforms are drawn.
@@ -132,29 +132,33 @@ class Recorder:
             self.discard()
             raise RecordingError(f"recording {self.path}: {exc.strerror or exc}") from None
 
-    def _channel(self, topic: str, schema: str, encoding: str, schema_data: dict | None) -> int:
+    def _channel(self, topic: str, schema: str, encoding: str, schema_data: dict | bytes | None,
+                 schema_encoding: str = "jsonschema") -> int:
         key = (topic, schema, encoding)
         if key not in self._channels:
             schema_id = 0
             if schema:
                 if schema not in self._schemas:
-                    self._schemas[schema] = self._writer.register_schema(
-                        schema, "jsonschema", json.dumps(schema_data).encode())
+                    data = schema_data if isinstance(schema_data, bytes) else json.dumps(schema_data).encode()
+                    self._schemas[schema] = self._writer.register_schema(schema, schema_encoding, data)
                 schema_id = self._schemas[schema]
             self._channels[key] = self._writer.register_channel(topic, encoding, schema_id)
         return self._channels[key]
 
     def _write(self, topic: str, schema: str, encoding: str, schema_data, data: bytes, log_ns: int,
-               pub_ns: int) -> None:
-        channel = self._channel(topic, schema, encoding, schema_data)
+               pub_ns: int, schema_encoding: str = "jsonschema") -> None:
+        channel = self._channel(topic, schema, encoding, schema_data, schema_encoding)
         seq = self._sequence[channel] = self._sequence.get(channel, 0) + 1
         self._writer.add_message(channel, log_time=log_ns, data=data, publish_time=pub_ns, sequence=seq)
         self.counts[topic] = self.counts.get(topic, 0) + 1
         self._pending += len(data)
 
-    def _json(self, topic: str, schema: str, body: dict, log_ns: int, stamp_ns: int) -> None:
-        self._write(topic, schema, JSON, foxglove.SCHEMAS[schema],
-                    json.dumps(body, separators=(",", ":")).encode(), log_ns, stamp_ns)
+    def _view(self, view: foxglove.View, stamp_ns: int) -> None:
+        """A Foxglove view, stamped and logged at the frame's capture time (so that a player shows a frame's
+        views with its image, not when the recorder got them)."""
+        e = foxglove.encode_view(view)
+        self._write(view.topic, e.schema_name, e.message_encoding, e.schema_data, e.data, stamp_ns, stamp_ns,
+                    e.schema_encoding)
 
     def add(self, topic: str, payload: bytes, log_ns: int) -> None:
         """Record one zenoh sample, and its Foxglove views when it is a frame or detections."""
@@ -167,24 +171,9 @@ class Recorder:
         cls = type(message)
         self._write(topic, f"moped/{cls.__name__}", MSGPACK, message_schema(cls), payload, log_ns,
                     publish_ns(message, log_ns))
-        if isinstance(message, Frame):
-            stamp = _source_ns(message, log_ns)
-            try:
-                image = foxglove.compressed_image(message.encoding, message.data, message.shape, stamp)
-            except (ValueError, TypeError):  # pixels that do not decode: the extraction stage reports them
-                return
-            self._json(IMAGE_TOPIC, "foxglove.CompressedImage", image, log_ns, stamp)
-        elif isinstance(message, Detections):
-            stamp = _source_ns(message, log_ns)
-            for tf in foxglove.frame_transforms(message.objects, stamp):
-                self._json(TF_TOPIC, "foxglove.FrameTransform", tf, log_ns, stamp)
-            known = [o for o in message.objects if o.model in self.models]
-            if self.models:
-                self._json(SCENE_TOPIC, "foxglove.SceneUpdate", foxglove.scene_update(known, self.models, stamp),
-                           log_ns, stamp)
-            if self.models and self.camera is not None:
-                self._json(ANNOTATIONS_TOPIC, "foxglove.ImageAnnotations",
-                           foxglove.image_annotations(known, self.models, self.camera, stamp), log_ns, stamp)
+        stamp, views = foxglove.message_views(message, self.models, self.camera, log_ns)
+        for view in views:
+            self._view(view, stamp)
 
     def flush_if_due(self) -> None:
         """Finish the open chunk and write it out once it holds ``chunk_size`` bytes or ``flush_s`` has passed
@@ -488,6 +477,7 @@ class TraceInfo:
     compression: set
     truncated: bool
     metadata: dict
+    views: str = "none"  # the Foxglove views' kind (common.foxglove.views_kind)
 
 
 def trace_info(path: str) -> TraceInfo:
@@ -496,9 +486,12 @@ def trace_info(path: str) -> TraceInfo:
     counts: dict[tuple, int] = {}
     start = end = None
     frames: dict[int, dict] = {}
+    view_encodings: dict[str, set] = {}
     for rec in reader:
         key = (rec.topic, rec.schema, rec.encoding)
         counts[key] = counts.get(key, 0) + 1
+        if rec.topic in VIEW_TOPICS:
+            view_encodings.setdefault(rec.topic, set()).add(rec.encoding)
         start = rec.log_ns if start is None else min(start, rec.log_ns)
         end = rec.log_ns if end is None else max(end, rec.log_ns)
         if rec.encoding == MSGPACK and rec.schema in ("moped/Detections", "moped/Hypotheses"):
@@ -527,7 +520,7 @@ def trace_info(path: str) -> TraceInfo:
         if "source" in steps and "filter" in steps:
             end_to_end.append(1000 * (max(t for _, t in steps["filter"]) - steps["source"][0][1]))
     return TraceInfo(counts, start or 0, end or 0, latencies, busy, end_to_end, reader.chunks, reader.compression,
-                     reader.truncated, reader.metadata)
+                     reader.truncated, reader.metadata, foxglove.views_kind(view_encodings))
 
 
 def percentiles(values: list, qs=(50, 90, 99)) -> list[float]:

@@ -44,7 +44,9 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATAFLOW = ROOT / "dataflow.yaml"
 STAGE_MODULES = {"source": "stages.source", "extraction": "stages.extraction", "matching": "stages.matching",
                  "clustering": "stages.clustering", "coarse": "stages.worker", "merging": "stages.merging",
-                 "fine": "stages.worker", "filtering": "stages.filtering", "sink": "stages.sink"}
+                 "fine": "stages.worker", "filtering": "stages.filtering", "sink": "stages.sink",
+                 "viewer": "stages.viewer", "ros2": "stages.ros2"}
+VIEWER = "viewer"  # the Foxglove live view's node (moped launch --foxglove), beside the sink
 
 
 def log(text: str) -> None:
@@ -83,7 +85,8 @@ class Graph:
 
     def __init__(self, flow: Dataflow, db: ModelDatabase, camera: Camera, config: dict, source: str,
                  as_json: bool = False, frames: int = 0, cv_threads: int = 1, record: str | None = None,
-                 live_fps: float = 0.0, connect: str | None = None):
+                 live_fps: float = 0.0, connect: str | None = None, foxglove: str | None = None,
+                 foxglove_wait: float = 0.0, ros2: int | None = None):
         # One run id per launch, one database per run: every stage loads the launcher's snapshot of it and
         # every message names both, so neither a process of another graph nor a changed models folder can
         # slip into this run's results.
@@ -94,8 +97,11 @@ class Graph:
         self.flow, self.camera, self.config = flow, camera, config
         self.source, self.as_json, self.frames, self.cv_threads = source, as_json, frames, cv_threads
         self.record, self.recording, self.live_fps = record, None, live_fps
+        self.foxglove, self.foxglove_wait = foxglove, foxglove_wait  # the live view's [HOST:]PORT, if any
+        self._stopping = threading.Event()  # set by a signal while the graph starts (Graph.run)
         # The graph's router: its own, listening (``zenoh.listen``), or one already running that it joins.
         self.connect = connect
+        self.ros2 = ros2  # a ROS 2 domain: the graph's results published as rmw_zenoh does (stages.ros2)
         self.endpoint = connect or free_endpoint(flow.listen)
         self.topics = Topics(flow.prefix, self.run_id)
         self.processes: dict[str, subprocess.Popen] = {}
@@ -154,6 +160,8 @@ class Graph:
                     raise RuntimeError(f"stage {name} exited with code {proc.returncode} while starting")
             if time.time() > deadline:
                 raise RuntimeError(f"stages not live after {timeout:.0f} s: {', '.join(missing)}")
+            if self._stopping.is_set():
+                raise KeyboardInterrupt
             time.sleep(0.05)
 
     def start(self) -> subprocess.Popen:
@@ -208,7 +216,14 @@ class Graph:
                 proc = self.spawn(self.spec(node_id, node.stage, node.queue_size, node.queue_policy, **options))
                 expected.append(node_id)
                 sink = proc if node.stage == "sink" else sink
-        self.wait_alive(expected)
+        if self.foxglove:  # the live view: its own process, an inbox that drops the oldest (stages.viewer)
+            self.spawn(self.spec(VIEWER, VIEWER, 1, "drop-oldest", foxglove=self.foxglove,
+                                 wait_s=self.foxglove_wait))
+            expected.append(VIEWER)
+        if self.ros2 is not None:  # an observer too: its inbox drops its oldest rather than hold the graph up
+            self.spawn(self.spec("ros2", "ros2", 4, "drop-oldest", domain=self.ros2))
+            expected.append("ros2")
+        self.wait_alive(expected, 120.0 + self.foxglove_wait)
         src = self.flow.node("source")
         self.spawn(self.spec(src.id, "source", src.queue_size, src.queue_policy, source=self.source,
                              end_token=self.end_token,
@@ -252,7 +267,7 @@ class Graph:
     def run(self) -> int:
         """Start, wait for the sink to print every frame (or a stop signal), stop. Exit code 0; a recording
         that fails stops the run, which raises its RecordingError."""
-        stop = threading.Event()
+        stop = self._stopping
         previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             self.start()
@@ -411,6 +426,26 @@ class Supervisor:
                                                                        self.graph.run_id, self.graph.database))
 
 
+def foxglove_address(args) -> str | None:
+    """``--foxglove [HOST:]PORT`` checked (a port in use fails in one line, before any process starts)."""
+    from launcher.cli import fail
+    if not getattr(args, "foxglove", None):
+        return None
+    from stages.viewer import AddressError, check_address
+    try:
+        host, port = check_address(args.foxglove)
+    except AddressError as exc:
+        fail(str(exc))
+    return f"{host}:{port}"
+
+
+def add_foxglove_options(p, what: str = "the graph's frames and results") -> None:
+    from stages.viewer import DEFAULT_ADDRESS
+    p.add_argument("--foxglove", nargs="?", const=DEFAULT_ADDRESS, metavar="[HOST:]PORT",
+                   help=f"serve {what} live to the Foxglove app (a WebSocket server, default {DEFAULT_ADDRESS}; "
+                        f"connect to ws://HOST:PORT)")
+
+
 def check_credentials(path: str | None) -> None:
     """Fail with one line when a given credentials file is unusable (before any process starts)."""
     from common.access import AccessError, read_credentials
@@ -438,7 +473,7 @@ def cmd_launch(args) -> int:
     if camera is None and flow.camera:
         from common.camera import CameraError, load_camera
         try:
-            camera = load_camera(flow.camera, rectified=args.rectified or None)
+            camera = load_camera(flow.camera)
         except CameraError as exc:
             fail(str(exc))
     if models is None and source is None:
@@ -472,10 +507,12 @@ def cmd_launch(args) -> int:
         DetectorConfig().with_overrides(overrides)  # reject a bad key here, before any process starts
     except ConfigError as exc:
         fail(f"{args.dataflow or DEFAULT_DATAFLOW}: config: {exc}")
+    foxglove = foxglove_address(args)
     from common.recording import RecordingError
     try:
         graph = Graph(flow, db, camera, overrides, source, args.json, args.frames, args.cv_threads,
-                      args.record, args.live_fps, args.connect)
+                      args.record, args.live_fps, args.connect, foxglove, args.foxglove_wait,
+                      ros2=args.ros2)
         return graph.run()
     except (RuntimeError, RecordingError, ModelError) as exc:
         fail(str(exc))
@@ -567,10 +604,16 @@ def add_commands(sub) -> None:
                    "(overrides zenoh.credentials of dataflow.yaml; see README, Access)")
     p.add_argument("--cv-threads", type=int, default=1,
                    help="OpenCV threads per stage process (1 suits pipelining; the cores for one frame at a time)")
+    p.add_argument("--ros2", nargs="?", type=int, const=0, default=None, metavar="DOMAIN",
+                   help="publish images, camera info, TF and detections to ROS 2 as rmw_zenoh does, in ROS domain "
+                        "DOMAIN (default 0); with --connect to an rmw_zenohd router, ROS 2 nodes subscribe directly")
+    add_foxglove_options(p)
+    p.add_argument("--foxglove-wait", type=float, default=0.0, metavar="S",
+                   help="with --foxglove: hold the frames until a Foxglove client subscribes (at most S seconds)")
     add_detector_options(p, models_required=False)
     p.set_defaults(func=cmd_launch)
     p = sub.add_parser("worker", help="attach one more process of a scalable stage to a running graph")
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the graph's router endpoint")
+    p.add_argument("--connect", default="tcp/127.0.0.1:7450", help="the graph's router endpoint")
     p.add_argument("--stage", choices=ATTACHABLE, help="extraction, matching, a worker of the coarse or fine pass, "
                    "or all: one extraction, one matching and one worker of both passes (default: a worker of "
                    "both passes)")

@@ -120,6 +120,7 @@ def cmd_trace_info(args) -> int:
     print(f"{args.file}: {Path(args.file).stat().st_size} bytes, {info.chunks} chunks "
           f"({', '.join(sorted(info.compression)) or 'unchunked'}), {state}")
     print(f"duration {(info.end_ns - info.start_ns) / 1e9:.3f} s, {sum(info.messages.values())} messages")
+    print(f"foxglove views: {info.views}")
     for name, values in info.metadata.items():
         print(f"metadata {name}: " + ", ".join(f"{k}={v}" for k, v in sorted(values.items())))
     print(f"\n{'topic':<32} {'type':<28} {'encoding':<10} {'messages':>8}")

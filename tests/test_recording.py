@@ -2,7 +2,8 @@
 ``--source mcap:`` on stage processes and zenoh sessions on loopback, files read back with mcap's reader.
 
 A recording must hold every message of a run, replay to the same detections (from its frames, or from a
-mid-pipeline topic), survive its recorder being killed, and carry Foxglove views that match Foxglove's schemas.
+mid-pipeline topic), survive its recorder being killed, and carry Foxglove views that decode with the schemas
+foxglove-sdk publishes (stored in the file); recordings with the older JSON views stay readable.
 """
 import base64
 import json
@@ -19,7 +20,6 @@ import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
-from common.foxglove import SCHEMAS
 from common.messages import Detections, decode
 from common.pipeline import Detection
 from common.recording import MSGPACK, RecordingReader, message_schema, trace_info
@@ -87,7 +87,9 @@ def test_every_message_of_a_104_frame_run_at_full_speed_is_recorded(tmp_path, ca
         expected = sum(1 for p in plans if p.pass_name == pass_name for ids in p.assignment.values() if ids)
         assert sum(c for t, c in counts.items() if t.startswith(f"moped/work/{pass_name}/")) == expected > 0
         assert counts[f"moped/hypotheses/{pass_name}"] == expected
-    assert counts["/moped/image"] == counts["/moped/annotations"] == counts["/moped/scene"] == n
+    for topic in ("/moped/image", "/moped/camera_calibration", "/moped/annotations", "/moped/scene", "/tf",
+                  "/moped/timing"):  # the Foxglove views: one message per frame on each
+        assert counts[topic] == n, topic
     detections = sorted(recorded(out, "moped/Detections"), key=lambda d: d.frame_id)
     assert [detection_json(d) for d in detections] == objects(results)
     for r in RecordingReader(out):  # publish time: the sender's output stamp, before the recorder got it
@@ -160,72 +162,111 @@ def test_the_sample_recording_replays_to_its_recorded_detections():
     assert objects(results) == [detection_json(d) for d in detections]
 
 
-def _check(value, schema: dict, where: str = "$") -> None:
-    """``value`` against the JSON-schema subset Foxglove's schemas use (and no field they do not list)."""
-    if "oneOf" in schema:
-        assert value in [o["const"] for o in schema["oneOf"]], where
-        return
-    kind = schema["type"]
-    if kind == "object":
-        assert isinstance(value, dict), where
-        assert set(schema.get("required", [])) <= set(value) <= set(schema["properties"]), where
-        for k, v in value.items():
-            _check(v, schema["properties"][k], f"{where}.{k}")
-    elif kind == "array":
-        assert isinstance(value, list), where
-        for i, v in enumerate(value):
-            _check(v, schema["items"], f"{where}[{i}]")
-    elif kind == "boolean":
-        assert isinstance(value, bool), where
-    elif kind in ("integer", "number"):
-        assert isinstance(value, int if kind == "integer" else (int, float)) and not isinstance(value, bool), where
-        assert schema.get("minimum", value) <= value <= schema.get("maximum", value), where
-    else:
-        assert kind == "string" and isinstance(value, str), where
-        if schema.get("contentEncoding") == "base64":
-            base64.b64decode(value, validate=True)
+VIEW_TYPES = {"/moped/image": "foxglove.CompressedImage", "/moped/camera_calibration": "foxglove.CameraCalibration",
+              "/moped/annotations": "foxglove.ImageAnnotations", "/moped/scene": "foxglove.SceneUpdate",
+              "/tf": "foxglove.FrameTransforms", "/moped/timing": "moped.FrameTiming"}
 
 
-def test_foxglove_channels_decode_with_foxglove_schemas():
-    # facts of Foxglove's published schemas (foxglove-sdk schemas/jsonschema) that the viewer relies on
-    points = SCHEMAS["foxglove.ImageAnnotations"]["properties"]["points"]["items"]
-    assert SCHEMAS["foxglove.CompressedImage"]["required"] == ["timestamp", "frame_id", "data", "format"]
-    assert [o["title"] for o in points["properties"]["type"]["oneOf"]][4] == "LINE_LIST"
-    assert SCHEMAS["foxglove.SceneUpdate"]["properties"]["entities"]["items"]["required"] == [
-        "timestamp", "frame_id", "id", "lifetime", "frame_locked", "metadata", "arrows", "cubes", "spheres",
-        "cylinders", "lines", "triangles", "texts", "models"]
-    assert SCHEMAS["foxglove.FrameTransform"]["required"] == [
-        "timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"]
+def test_foxglove_channels_decode_with_the_sdks_published_schemas():
+    import foxglove.messages
+    from published_schemas import decode_view, stamp_ns
     by_topic: dict[str, list] = {}
     with open(SAMPLE, "rb") as f:  # a complete file: mcap's indexed reader, through the summary
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages():
-            if channel.message_encoding == "json":
-                assert schema.encoding == "jsonschema" and json.loads(schema.data) == SCHEMAS[schema.name]
-                body = json.loads(message.data)
-                _check(body, SCHEMAS[schema.name])
-                by_topic.setdefault(channel.topic, []).append((schema.name, body, message.publish_time))
+            if channel.topic in VIEW_TYPES:
+                assert schema.name == VIEW_TYPES[channel.topic]
+                if schema.name.startswith("foxglove."):  # the schema stored is the one foxglove-sdk publishes
+                    published = getattr(foxglove.messages, schema.name.split(".")[1]).get_schema()
+                    assert (schema.encoding, channel.message_encoding) == ("protobuf", "protobuf")
+                    assert (schema.encoding, schema.data) == (published.encoding, published.data)
+                body = decode_view(schema.name, schema.encoding, schema.data, channel.message_encoding, message.data)
+                assert message.log_time == message.publish_time  # logged at the frame's capture time
+                by_topic.setdefault(channel.topic, []).append((body, message.log_time))
             else:
                 assert channel.message_encoding == MSGPACK and schema.encoding == "jsonschema"
                 assert json.loads(schema.data) == message_schema(type(decode(message.data)))
     detections = sorted(recorded(SAMPLE, "moped/Detections"), key=lambda d: d.frame_id)
-    images, annotations = by_topic["/moped/image"], by_topic["/moped/annotations"]
-    assert {name for name, _, _ in images} == {"foxglove.CompressedImage"} and len(images) == 3
-    for (_, image, _), (_, ann, _), det in zip(images, annotations, detections):
-        assert image["timestamp"] == ann["points"][0]["timestamp"]  # the viewer pairs them by timestamp
-        pixels = cv2.imdecode(np.frombuffer(base64.b64decode(image["data"]), np.uint8), cv2.IMREAD_COLOR)
-        assert image["format"] == "jpeg" and pixels.shape == (480, 640, 3)
+    captured = [round(d.stamps["source"][0] * 1e9) for d in detections]
+    assert set(by_topic) == set(VIEW_TYPES)
+    for topic, items in by_topic.items():  # one message per frame on every channel, at that frame's capture time
+        assert [t for _, t in items] == captured, topic
+        if topic != "/moped/timing":
+            stamps = [b.get("timestamp") or b.get("transforms", [{}])[0].get("timestamp") or
+                      b["deletions"][0]["timestamp"] for b, _ in items]
+            assert [stamp_ns(s) for s in stamps] == captured, topic
+    camera = json.loads(recorded_metadata(SAMPLE)["camera"])
+    for (image, _), (calibration, _), (ann, _), det in zip(by_topic["/moped/image"],
+                                                           by_topic["/moped/camera_calibration"],
+                                                           by_topic["/moped/annotations"], detections):
+        pixels = cv2.imdecode(np.frombuffer(image["data"], np.uint8), cv2.IMREAD_COLOR)
+        assert image["format"] == "jpeg" and image["frame_id"] == "camera" and pixels.shape == (480, 640, 3)
+        assert (calibration["width"], calibration["height"], calibration["frame_id"]) == (640, 480, "camera")
+        assert calibration["K"] == [camera["fx"], 0, camera["cx"], 0, camera["fy"], camera["cy"], 0, 0, 1]
+        assert calibration["P"] == [camera["fx"], 0, camera["cx"], 0, 0, camera["fy"], camera["cy"], 0, 0, 0, 1, 0]
         assert [len(p["points"]) for p in ann["points"]] == [24] * len(det.objects)
+        assert {p["type"] for p in ann["points"]} == {"LINE_LIST"}
         assert [t["text"].split()[0] for t in ann["texts"]] == [o.model for o in det.objects]
         assert all(0 <= p["x"] <= 640 and 0 <= p["y"] <= 480 for a in ann["points"] for p in a["points"])
-    scenes = [body for _, body, _ in by_topic["/moped/scene"]]
+    scenes = [body for body, _ in by_topic["/moped/scene"]]
     assert [len(s["entities"]) for s in scenes] == [len(d.objects) for d in detections]
-    assert all(len(e["cubes"]) == 1 for s in scenes for e in s["entities"])
-    transforms = [body for _, body, _ in by_topic["/tf"]]
-    assert len(transforms) == sum(len(d.objects) for d in detections)
-    assert {t["child_frame_id"] for t in transforms} == {e["frame_id"] for s in scenes for e in s["entities"]}
-    first = detections[0].objects[0]
-    np.testing.assert_allclose([transforms[0]["translation"][k] for k in "xyz"], first.tvec)
+    assert all(len(e["cubes"]) == 1 and e["frame_locked"] for s in scenes for e in s["entities"])
+    assert all(s["deletions"][0]["type"] == "ALL" for s in scenes)
+    for (tf, _), scene, det in zip(by_topic["/tf"], scenes, detections):
+        transforms = tf["transforms"]
+        assert [t["child_frame_id"] for t in transforms] == [e["frame_id"] for e in scene["entities"]]
+        assert {t["parent_frame_id"] for t in transforms} <= {"camera"}
+        for t, obj in zip(transforms, detection_json(det)):
+            np.testing.assert_allclose([t["translation"][k] for k in "xyz"], obj["t"], rtol=0, atol=1e-12)
+            np.testing.assert_allclose([t["rotation"][k] for k in "xyzw"], obj["q"], rtol=0, atol=1e-12)
+    for (timing, _), det in zip(by_topic["/moped/timing"], detections):
+        assert timing["frame_id"] == det.frame_id and timing["by"] == det.by
+        assert set(timing["timings_ms"]) == set(det.timings_ms) and timing["latency_ms"] > 0
+
+
+def recorded_metadata(path) -> dict:
+    reader = RecordingReader(path)
+    for _ in reader:
+        pass
+    return reader.metadata["moped"]
+
+
+def test_an_older_recording_with_json_views_stays_readable(tmp_path, capsys):
+    """A recording of an earlier build (Foxglove views as JSON with Foxglove's JSON schemas): trace info says
+    so, and its frames still drive a graph to the recorded detections."""
+    from mcap.writer import Writer
+    old = tmp_path / "old.mcap"
+    with open(SAMPLE, "rb") as f, open(old, "wb") as out:
+        writer = Writer(out)
+        writer.start()
+        image_schema = writer.register_schema("foxglove.CompressedImage", "jsonschema",
+                                              json.dumps({"title": "foxglove.CompressedImage",
+                                                          "type": "object"}).encode())
+        image_channel = writer.register_channel("/moped/image", "json", image_schema)
+        channels: dict = {}
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if channel.message_encoding != MSGPACK:
+                continue
+            if channel.topic not in channels:
+                sid = writer.register_schema(schema.name, schema.encoding, schema.data)
+                channels[channel.topic] = writer.register_channel(channel.topic, MSGPACK, sid)
+            writer.add_message(channels[channel.topic], message.log_time, message.data, message.publish_time)
+            msg = decode(message.data)
+            if schema.name == "moped/Frame":
+                t = round(msg.stamps["source"][0] * 1e9)
+                body = {"timestamp": {"sec": t // 10**9, "nsec": t % 10**9}, "frame_id": "camera",
+                        "data": base64.b64encode(msg.data).decode(), "format": msg.encoding}
+                writer.add_message(image_channel, message.log_time, json.dumps(body).encode(), t)
+        writer.finish()
+    assert trace_info(str(old)).views == "json (older recording)"
+    assert trace_info(str(SAMPLE)).views == "protobuf (foxglove-sdk)"
+    assert main(["trace", "info", str(old)]) == 0
+    text = capsys.readouterr().out
+    assert "foxglove views: json (older recording)" in text and "/moped/image" in text
+    demo = ensure_demo()
+    results = Launch("--source", f"mcap:{old}", "--models", demo.models, *DEMO_CAMERA).results()
+    assert objects(results) == [detection_json(d) for d in sorted(recorded(SAMPLE, "moped/Detections"),
+                                                                  key=lambda d: d.frame_id)]
 
 
 def test_bad_input_gets_one_line_naming_it(tmp_path, capsys):
