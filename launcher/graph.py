@@ -473,7 +473,7 @@ def cmd_launch(args) -> int:
     if camera is None and flow.camera:
         from common.camera import CameraError, load_camera
         try:
-            camera = load_camera(flow.camera)
+            camera = load_camera(flow.camera, rectified=args.rectified or None)
         except CameraError as exc:
             fail(str(exc))
     if models is None and source is None:
