@@ -5,6 +5,7 @@ reference composition and what ``moped detect`` runs.
 """
 from __future__ import annotations
 
+import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -53,6 +54,22 @@ class DetectionResult:
     @property
     def latency_ms(self) -> float:
         return sum(self.timings_ms.values())
+
+
+def format_result(image: str, objects: list[Detection], timings_ms: dict, latency_ms: float,
+                  as_json: bool, by: dict | None = None) -> str:
+    """One image's result: the original MOPED's text form, or exactly one JSON line (with ``by``, which
+    process ran each stage, when the graph made it)."""
+    if as_json:
+        line = {"image": image, "objects": [o.to_json() for o in objects], "latency_ms": round(latency_ms, 3),
+                "timings_ms": {k: round(v, 3) for k, v in timings_ms.items()}}
+        return json.dumps(line if by is None else {**line, "by": by})
+    lines = [f"{image}: Found {len(objects)} objects"]
+    for o in objects:
+        t, q = o.tvec, o.quaternion
+        lines.append(f"  {o.model}  translation [{t[0]:.6g} {t[1]:.6g} {t[2]:.6g}]  "
+                     f"quaternion [{q[0]:.6g} {q[1]:.6g} {q[2]:.6g} {q[3]:.6g}]  score {o.score:.2f}")
+    return "\n".join(lines)
 
 
 def to_detections(db: ModelDatabase, matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,

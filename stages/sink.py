@@ -18,7 +18,7 @@ from stages.node import HeldResults, Node, NodeSpec, log, stage_main
 
 
 def run(spec: NodeSpec) -> None:
-    from launcher.cli import format_result
+    from common.pipeline import format_result
     node = Node(spec)
     as_json = bool(spec.options.get("json"))
     end_token = spec.options.get("end_token", "")
