@@ -1,7 +1,7 @@
 # The MOPED graph (see launcher/dataflow.py for the schema). `moped launch` runs it; any value here can
 # be overridden on its command line (--models, --camera, --seed, --matcher, --set section.key=value).
 zenoh:
-  listen: tcp/127.0.0.1:7447     # the launcher's router; other processes connect here (0 = any free port)
+  listen: tcp/127.0.0.1:7450     # the launcher's router (rmw_zenohd has 7447); others connect here (0 = any free port)
   prefix: moped/
   # credentials: graph.credentials  # user:password lines: only these users may join (README, Access)
 models: null                     # a folder of model files; null = the embedded demo's cards

@@ -18,7 +18,7 @@ from common.pipeline import Detection, Detector
 
 # Modules that add their own subcommands: add_commands(subparsers) for top-level commands,
 # add_model_commands(model_subparsers, build_subparsers) for `moped model ...` and `moped model build ...`.
-COMMAND_MODULES = ("launcher.graph", "launcher.recording", "launcher.model_tools", "bench.cli")
+COMMAND_MODULES = ("launcher.graph", "launcher.recording", "launcher.ros2", "launcher.model_tools", "bench.cli")
 
 
 def fail(message: str) -> NoReturn:

@@ -94,7 +94,7 @@ def output_topic(node: NodeDef, output: str, prefix: str = "moped/") -> str:
 @dataclass
 class Dataflow:
     nodes: list[NodeDef]
-    listen: str = "tcp/127.0.0.1:7447"
+    listen: str = "tcp/127.0.0.1:7450"
     prefix: str = "moped/"
     models: str | None = None
     camera: str | None = None
@@ -175,7 +175,7 @@ def parse_dataflow(doc, name: str = "dataflow.yaml", base: Path | None = None) -
     def path(value):
         return None if value is None else str((base / value) if base and not Path(value).is_absolute() else value)
 
-    return Dataflow(nodes, _text(zen, "listen", f"{name}: zenoh", "tcp/127.0.0.1:7447"),
+    return Dataflow(nodes, _text(zen, "listen", f"{name}: zenoh", "tcp/127.0.0.1:7450"),
                     _prefix(_text(zen, "prefix", f"{name}: zenoh", "moped/"), f"{name}: zenoh"),
                     path(_text(doc, "models", name)), path(_text(doc, "camera", name)), config,
                     path(_text(zen, "credentials", f"{name}: zenoh")), str(folder))

@@ -140,7 +140,7 @@ def cmd_trace_info(args) -> int:
 def add_commands(sub) -> None:
     p = sub.add_parser("record", help="record a running graph's messages to an mcap file")
     p.add_argument("out", metavar="OUT.mcap")
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the graph's router endpoint")
+    p.add_argument("--connect", default="tcp/127.0.0.1:7450", help="the graph's router endpoint")
     p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
     p.add_argument("--prefix", default="moped/")
     p.add_argument("--topics", nargs="+", default=[], metavar="PATTERN",
@@ -153,7 +153,7 @@ def add_commands(sub) -> None:
 
     p = sub.add_parser("replay", help="publish a recording's messages into a running graph")
     p.add_argument("file", metavar="IN.mcap")
-    p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the graph's router endpoint")
+    p.add_argument("--connect", default="tcp/127.0.0.1:7450", help="the graph's router endpoint")
     p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
     p.add_argument("--prefix", default="moped/", help="the graph's topic prefix (where it reports finished frames)")
     pace = p.add_mutually_exclusive_group()

@@ -70,7 +70,7 @@ def _node(doc, node_id):
 @pytest.mark.parametrize("edit, key", [
     (lambda d: d.update(models=5), "'models' must be a string"),
     (lambda d: d.update(camera=[1, 2]), "'camera' must be a string"),
-    (lambda d: d["zenoh"].update(listen=7447), "zenoh: 'listen' must be a string"),
+    (lambda d: d["zenoh"].update(listen=7450), "zenoh: 'listen' must be a string"),
     (lambda d: d["zenoh"].update(prefix="moped/*/"), "zenoh: 'prefix' 'moped/*/' is not a zenoh key prefix"),
     (lambda d: d["zenoh"].update(prefix="$moped/"), "zenoh: 'prefix' '$moped/' is not a zenoh key prefix"),
     (lambda d: d["zenoh"].update(prefix="moped#/"), "zenoh: 'prefix' 'moped#/' is not a zenoh key prefix"),

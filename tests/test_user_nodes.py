@@ -132,7 +132,7 @@ def test_stages_still_take_only_their_own_wiring(doc, tmp_path, edit, message):
 
 
 def test_the_launcher_runs_a_node_as_python_path_args_in_the_dataflow_folder(tmp_path):
-    spec = NodeSpec(node="nearest", stage="user", endpoint="tcp/127.0.0.1:7447", prefix="moped/", queue_size=4,
+    spec = NodeSpec(node="nearest", stage="user", endpoint="tcp/127.0.0.1:7450", prefix="moped/", queue_size=4,
                     credentials="/abs/graph.credentials", run="r1", database="d1",
                     options={"path": "/flows/nearest.py", "args": ["--max-distance", "2"], "env": {"LEVEL": "3"},
                              "cwd": "/flows", "inputs": {"detections": "moped/detections"},
@@ -141,7 +141,7 @@ def test_the_launcher_runs_a_node_as_python_path_args_in_the_dataflow_folder(tmp
     assert cmd == [sys.executable, "/flows/nearest.py", "--max-distance", "2"] and cwd == "/flows"
     assert env["LEVEL"] == "3" and env["PYTHONPATH"].split(":")[0] == str(ROOT)
     assert json.loads(env[CONFIG_ENV]) == {
-        "endpoint": "tcp/127.0.0.1:7447", "prefix": "moped/", "run": "r1", "database": "d1",
+        "endpoint": "tcp/127.0.0.1:7450", "prefix": "moped/", "run": "r1", "database": "d1",
         "credentials": "/abs/graph.credentials", "node": "nearest", "inputs": {"detections": "moped/detections"},
         "outputs": {"nearest": "moped/nodes/nearest/nearest"}, "queue_size": 4, "queue_sizes": {"detections": 16},
         "queue_policy": "backpressure"}
