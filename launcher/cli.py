@@ -6,6 +6,7 @@ import importlib
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import NoReturn
 
@@ -108,8 +109,10 @@ def cmd_detect(args) -> int:
     if args.overlay:
         from common.overlay import draw_detections
         Path(args.overlay).mkdir(parents=True, exist_ok=True)
+    viewer = start_viewer(args)
     status = 0
-    for path in args.images:
+    for frame_id, path in enumerate(args.images):
+        stamp_ns = time.time_ns()
         try:
             image = read_image(path, config.extraction.max_pixels)
             result = detector.detect(image)
@@ -118,11 +121,32 @@ def cmd_detect(args) -> int:
             status = 1
             continue
         print(format_result(path, result.objects, result.timings_ms, result.latency_ms, args.json), flush=True)
+        if viewer is not None:
+            from stages.viewer import show_result
+            show_result(viewer, frame_id, path, image, result, {m.name: m for m in detector.db.models}, camera,
+                        stamp_ns)
         if args.overlay:
             import cv2
             out = Path(args.overlay) / (Path(path).stem + ".png")
             cv2.imwrite(str(out), draw_detections(image, result.objects, detector.db, camera))
+    if viewer is not None:
+        viewer.stop(linger_s=1.0)
     return status
+
+
+def start_viewer(args):
+    """``--foxglove``: the Foxglove WebSocket server (stages.viewer), once a client watches when
+    ``--foxglove-wait`` says so; None without the flag."""
+    from launcher.graph import foxglove_address
+    address = foxglove_address(args)
+    if address is None:
+        return None
+    from stages.viewer import FoxgloveServer
+    server = FoxgloveServer(address)
+    print(f"moped: Foxglove live view on {server.url}", file=sys.stderr, flush=True)
+    if args.foxglove_wait > 0 and not server.wait_watched(args.foxglove_wait):
+        print("moped: no Foxglove client subscribed: detecting anyway", file=sys.stderr, flush=True)
+    return server
 
 
 def cmd_model_import(args) -> int:
@@ -169,6 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_detector_options(p)
     p.add_argument("--json", action="store_true", help="one JSON object per line per image")
     p.add_argument("--overlay", metavar="DIR", help="write each image with the detections drawn")
+    from launcher.graph import add_foxglove_options
+    add_foxglove_options(p, "each image's result as it is detected")
+    p.add_argument("--foxglove-wait", type=float, default=0.0, metavar="S",
+                   help="with --foxglove: start once a Foxglove client subscribes (at most S seconds)")
     p.add_argument("images", nargs="+", metavar="IMAGE")
     p.set_defaults(func=cmd_detect)
 

@@ -93,21 +93,59 @@ def cmd_replay(args) -> int:
     if not Path(args.file).is_file():
         fail(f"recording {args.file}: no such file")
     stop = _until_signal()
-    session = _open_client(args.connect, args.credentials)
+    session, viewer = _open_client(args.connect, args.credentials), None
     try:
         try:
             graph = graph_info(session, args.prefix, wait_s=3.0)
         except ConnectError:
             graph = None
             log(f"no graph answered on {args.prefix}graph: publishing the messages as recorded")
+        viewer = replay_viewer(args, session, graph)
         n = replay(args.file, session, args.topics, args.rate, args.fast, args.loop, args.start, args.prefix,
                    running=lambda: not stop.is_set(), graph=graph)
     except RecordingError as exc:
         fail(str(exc))
     finally:
+        if viewer is not None:
+            viewer.close()
         session.close()
     log(f"replayed {n} messages from {args.file}")
     return 0
+
+
+def replay_viewer(args, session: zenoh.Session, graph):
+    """``moped replay --foxglove``: a Foxglove live view of what the replay brings about on the session (the
+    graph's frames and results, or the recorded ones where no graph runs); boxes with the graph's database
+    and camera, else ``--models`` and the recording's camera. None without the flag."""
+    from launcher.graph import foxglove_address
+    address = foxglove_address(args)
+    if address is None:
+        return None
+    from common.recording import RecordingReader
+    from stages.viewer import FoxgloveServer, LiveViewer
+    camera, models = None, None
+    if graph is not None and graph.camera:
+        camera = Camera.from_dict(graph.camera)
+        from stages.serving import fetch_database
+        from stages.node import JoinError
+        try:
+            models = models_by_name(str(fetch_database(session, Topics(args.prefix), graph.database_hash,
+                                                       graph.database_blob)))
+        except (JoinError, ConnectError) as exc:
+            log(f"Foxglove view without boxes: {exc}")
+    else:
+        reader = RecordingReader(args.file)
+        for _ in reader:  # the recorder's metadata comes before its first message
+            break
+        if "camera" in reader.metadata.get("moped", {}):
+            camera = Camera.from_dict(json.loads(reader.metadata["moped"]["camera"]))
+    if args.models:
+        models = models_by_name(args.models)
+    server = FoxgloveServer(address)
+    log(f"Foxglove live view on {server.url}")
+    if args.foxglove_wait > 0 and not server.wait_watched(args.foxglove_wait):
+        log("no Foxglove client subscribed: replaying anyway")
+    return LiveViewer(session, args.prefix, server, models, camera)
 
 
 def cmd_trace_info(args) -> int:
@@ -164,6 +202,11 @@ def add_commands(sub) -> None:
     p.add_argument("--start", type=float, default=0.0, metavar="SECONDS", help="skip the first SECONDS")
     p.add_argument("--topics", nargs="+", default=[], metavar="PATTERN",
                    help="replay only topics matching these zenoh key expressions")
+    from launcher.graph import add_foxglove_options
+    add_foxglove_options(p, "the replayed frames and the graph's results")
+    p.add_argument("--foxglove-wait", type=float, default=0.0, metavar="S",
+                   help="with --foxglove: start once a Foxglove client subscribes (at most S seconds)")
+    p.add_argument("--models", help="model database, for the Foxglove boxes (default: the running graph's)")
     p.set_defaults(func=cmd_replay)
 
     trace = sub.add_parser("trace", help="look into recordings").add_subparsers(dest="trace_command", required=True)

@@ -138,6 +138,19 @@ class FoxgloveServer:
         self.server.stop()
 
 
+def show_result(server: FoxgloveServer, frame_id: int, name: str, image, result, models: dict, camera,
+                stamp_ns: int) -> None:
+    """Serve one in-process result (``moped detect --foxglove``): the image as decoded, and its detections."""
+    if not server.watched():
+        server.skipped += 1
+        return
+    from common.foxglove import detection_views, frame_views
+    views = frame_views("raw", image.tobytes(), list(image.shape), camera, stamp_ns)
+    views += detection_views(frame_id, name, result.objects, result.timings_ms, {}, stamp_ns, models, camera,
+                             result.latency_ms)
+    server.publish(stamp_ns, views)
+
+
 class LiveViewer:
     """Serves what ``session`` receives of the graph under ``prefix`` (frames and detections, of any run):
     a bounded inbox that drops the oldest, and one thread that encodes and publishes."""
