@@ -3,7 +3,8 @@
     python -m bench.bench_detect [--repeats N]
 
 Reports plain OpenCV SIFT and ``extract_features`` against the full detect, timed interleaved per frame, the median of each step, and matching time and
-detections for the four matching modes on the same features. Writes bench/results/detect.md and
+detections for every matching mode on the same features (with the instances found: clearly visible ones
+and the original's detections, ``bench.paper.real_recall``). Writes bench/results/detect.md and
 bench/results/detect.png.
 """
 from __future__ import annotations
@@ -24,12 +25,21 @@ from common.matching import MatchIndex, match_features
 from common.models import load_database
 from common.pipeline import STEPS, Detector
 from bench.data import EXAMPLE, RESULTS, run_on_real_data, progress, pyplot
+from bench.paper import real_recall
 
 ORIGINAL_2_THREADS_S = 2.2  # the original C++ library on this kind of machine (data README)
 
 
 def median(values) -> float:
     return statistics.median(values) if values else float("nan")
+
+
+def found_share(recall: dict | None, key: str) -> str:
+    """``real_recall``'s (found, of) as "found/of (share)"."""
+    if recall is None:
+        return "-"
+    hit, of = recall[key]
+    return f"{hit}/{of} ({hit / of:.2f})" if of else "-"
 
 
 def run(repeats: int) -> str:
@@ -70,16 +80,16 @@ def run(repeats: int) -> str:
         progress(f"matching mode {mode}")
         index = MatchIndex(db, cfg.matching)
         mode_detector = Detector(db, camera, cfg)
-        times, counts, same = [], [], 0
+        times, counts, same, detected = [], [], 0, {}
         for name, f in features.items():
-            for _ in range(max(1, repeats if cfg.matching.mode != "brute" else 1)):
+            for _ in range(max(1, repeats if cfg.matching.mode not in ("brute", "exact") else 1)):
                 t0 = time.perf_counter()
                 m = match_features(f, index)
                 times.append((time.perf_counter() - t0) * 1000)
             counts.append(len(m))
-            objects = sorted(o.model for o in mode_detector.detect(images[name]).objects)
-            same += objects == found[name]
-        modes[mode] = (median(times), statistics.mean(counts), same)
+            detected[name] = mode_detector.detect(images[name]).objects
+            same += sorted(o.model for o in detected[name]) == found[name]
+        modes[mode] = (median(times), statistics.mean(counts), same, real_recall(detected))
 
     sift_ms, extract_ms, full_ms = median(sift), median(extract), median(full)
     lines = [
@@ -103,9 +113,11 @@ def run(repeats: int) -> str:
         f"Original C++ MOPED, 2 threads, same machine kind: {ORIGINAL_2_THREADS_S * 1000:.0f} ms per frame: "
         f"this is **{ORIGINAL_2_THREADS_S * 1000 / full_ms:.1f}x** faster (target >= 8x).",
         "",
-        "| matching mode | median match ms | matches per frame | frames with the same detections as moped |",
-        "|---|---|---|---|",
-        *[f"| {mode} | {ms:.1f} | {n:.0f} | {same}/{len(images)} |" for mode, (ms, n, same) in modes.items()],
+        "| matching mode | median match ms | matches per frame | frames with the same detections as moped "
+        "| clearly visible instances found | original's detections found |",
+        "|---|---|---|---|---|---|",
+        *[f"| {mode} | {ms:.1f} | {n:.0f} | {same}/{len(images)} | {found_share(rec, 'clear')} | "
+          f"{found_share(rec, 'original')} |" for mode, (ms, n, same, rec) in modes.items()],
         "",
     ]
     RESULTS.mkdir(parents=True, exist_ok=True)

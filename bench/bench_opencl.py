@@ -3,9 +3,10 @@
     python -m bench.bench_opencl [--quick] [--repeats N]
 
 Matches the real frames' features against the 14 real models and against 20 to 200 models (the real ones
-plus copies with perturbed descriptors) with FLANN ``moped``, ``posesec``, numpy ``brute`` and ``opencl``,
-checks that ``opencl`` returns exactly ``brute``'s matches, and measures OpenCV's OpenCL (T-API) paths for
-feature extraction. Writes bench/results/opencl.md and bench/results/opencl.png.
+plus copies with perturbed descriptors) with FLANN ``moped``, ``posesec``, numpy ``brute`` (exact 2-NN per
+model), numpy ``exact`` (the ``moped`` rule on the exact k-NN) and ``opencl`` (``exact`` on OpenCL), checks
+that ``opencl`` returns exactly ``exact``'s matches, and measures OpenCV's OpenCL (T-API) paths for feature
+extraction. Writes bench/results/opencl.md and bench/results/opencl.png.
 """
 from __future__ import annotations
 
@@ -28,8 +29,9 @@ from common.models import Model, ModelDatabase, load_database
 from common.opencl_matching import choose_device
 from bench.data import EXAMPLE, RESULTS, progress, pyplot
 
-MODES = ("moped", "posesec", "brute", "opencl")
-LABELS = {"moped": "FLANN moped (k=4)", "posesec": "FLANN posesec", "brute": "numpy brute", "opencl": "OpenCL"}
+MODES = ("moped", "posesec", "brute", "exact", "opencl")
+LABELS = {"moped": "FLANN moped (k=4)", "posesec": "FLANN posesec", "brute": "numpy brute",
+          "exact": "numpy exact (k=4)", "opencl": "OpenCL exact (k=4)"}
 
 
 def replicated(db: ModelDatabase, n: int, seed: int = 0) -> ModelDatabase:
@@ -135,7 +137,7 @@ def run(quick: bool, repeats: int) -> str:
     sizes = [14, 50] if quick else [14, 20, 50, 100, 200]
     device, reason = choose_device()
     if device is None:
-        progress(f"{reason}: the opencl column is numpy brute")
+        progress(f"{reason}: the opencl column is numpy exact")
     results, load_start = {}, os.getloadavg()[0]
     for n in sizes:
         db = base if n == len(base.models) else replicated(base, n)
@@ -154,11 +156,11 @@ def run(quick: bool, repeats: int) -> str:
         "14 models add copies of the real models with each descriptor value moved by up to +-8.",
         "",
         "| models | features | " + " | ".join(f"{LABELS[m]} ms" for m in MODES)
-        + " | OpenCL = brute (same matches) | index build ms (moped / posesec) |",
+        + " | OpenCL = exact (same matches) | index build ms (moped / posesec) |",
         "|---|---|" + "---|" * len(MODES) + "---|---|",
     ]
     for n, (nf, res) in results.items():
-        same = same_matches(res["opencl"][2], res["brute"][2])
+        same = same_matches(res["opencl"][2], res["exact"][2])
         lines.append(f"| {n} | {nf} | " + " | ".join(f"{res[m][1]:.0f}" for m in MODES)
                      + f" | {'yes' if same else 'NO'} | {res['moped'][0]:.0f} / {res['posesec'][0]:.0f} |")
     progress("extraction on OpenCV's OpenCL path")

@@ -214,6 +214,35 @@ def _real_score(found: list[str], clear: dict, at_most: dict) -> tuple[int, int,
     return hit, sum(clear.values()), plausible, len(found)
 
 
+def real_recall(detections: dict) -> dict | None:
+    """Instances found on the real frames, from ``detections`` {image name: [Detection]}: "clear", the clearly
+    visible instances of tests/real_data.py found, and "original", the original's detections
+    (original-detections.tsv) with one of ours of that model within 5 cm (each of ours used once, the
+    original's strongest first, as tests/test_detect_real.py pairs them); each as (found, of). None without
+    the table."""
+    expectations = _real_expectations()
+    if expectations is None:
+        return None
+    hit = clear = 0
+    for name, objects in detections.items():
+        a, b, _, _ = _real_score([o.model for o in objects], expectations.CLEARLY_VISIBLE[name],
+                                 expectations.AT_MOST[name])
+        hit, clear = hit + a, clear + b
+    paired = total = 0
+    for name, originals in expectations.read_original_detections().items():
+        if name not in detections:
+            continue
+        ours = list(range(len(detections[name])))
+        for model, t, _, _ in sorted(originals, key=lambda o: -o[3]):
+            total += 1
+            near = [i for i in ours if detections[name][i].model == model
+                    and np.linalg.norm(detections[name][i].tvec - np.asarray(t)) < 0.05]
+            if near:
+                ours.remove(near[0])
+                paired += 1
+    return {"clear": (hit, clear), "original": (paired, total)}
+
+
 def bench_movie(sz: Sizes, emit) -> dict:
     out = {"synthetic": [], "real": [], "modes": [], "passes": [], "threads": []}
     size = sz.movie_resolution
