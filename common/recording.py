@@ -343,14 +343,15 @@ class RecordingReader:
                                        r.log_time, r.publish_time, r.data)
 
 
-def topic_filter(patterns: list[str]):
-    """A predicate over topics: matches one of the zenoh key expressions ``patterns`` (all when empty)."""
+def topic_filter(patterns: list[str], flag: str = "--topics"):
+    """A predicate over topics: matches one of the zenoh key expressions ``patterns`` (all when empty); a
+    pattern that is no key expression is a RecordingError naming ``flag``."""
     keys = []
     for p in patterns:
         try:
             keys.append(zenoh.KeyExpr(p))
         except zenoh.ZError:
-            raise RecordingError(f"--topics '{p}': not a zenoh key expression") from None
+            raise RecordingError(f"{flag} '{p}': not a zenoh key expression") from None
     return lambda topic: not keys or any(k.intersects(zenoh.KeyExpr(topic)) for k in keys)
 
 
@@ -404,11 +405,12 @@ class _Completions:
 def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: float = 1.0, fast: bool = False,
            loop: bool = False, start_s: float = 0.0, prefix: str = "moped/", window: int = 4,
            stall_s: float = 60.0, match_s: float = 10.0, linger_s: float = 5.0, running=lambda: True,
-           graph: GraphInfo | None = None) -> int:
-    """Publish a recording's dataflow messages (not its Foxglove views) on their topics, from ``start_s``
-    seconds in: at their recorded pace divided by ``rate``, or with ``fast`` as soon as fewer than ``window``
-    frames are unfinished in the graph. Publishers block rather than drop; a topic's first message waits up
-    to ``match_s`` for a subscriber. Returns the messages published.
+           graph: GraphInfo | None = None, exclude: list[str] = ()) -> int:
+    """Publish a recording's dataflow messages (not its Foxglove views) on their topics (those matching
+    ``patterns``, all when empty, less those matching ``exclude``), from ``start_s`` seconds in (after the
+    recording's first message): at their recorded pace divided by ``rate``, or with ``fast`` as soon as fewer
+    than ``window`` frames are unfinished in the graph. Publishers block rather than drop; a topic's first
+    message waits up to ``match_s`` for a subscriber. Returns the messages published.
 
     At the end it waits for the graph to finish the frames it sent (``--fast``: RecordingError after
     ``stall_s`` without progress; otherwise up to ``linger_s`` without progress), and lingers a moment:
@@ -416,6 +418,7 @@ def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: fl
     Into a running ``graph``, every message is re-stamped with its run id and database (else the graph's
     stages drop them as another run's), and frames go to its ``input/frames``."""
     wanted = topic_filter(list(patterns))
+    unwanted = topic_filter(list(exclude), "--exclude-topics") if exclude else (lambda topic: False)
     completions, ingress = _Completions(session, prefix), Topics(prefix).ingress
     publishers: dict[str, zenoh.Publisher] = {}
     published, start_ns = 0, int(start_s * 1e9)
@@ -428,7 +431,8 @@ def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: fl
                 if not running():
                     return published
                 first_ns = rec.log_ns if first_ns is None else first_ns
-                if rec.encoding not in REPLAYABLE or not wanted(rec.topic) or rec.log_ns - first_ns < start_ns:
+                if rec.encoding not in REPLAYABLE or not wanted(rec.topic) or unwanted(rec.topic) \
+                        or rec.log_ns - first_ns < start_ns:
                     continue
                 frame_id = _frame_id(rec)
                 if frame_id is not None and frame_id >= 0 and frame_id not in sent:

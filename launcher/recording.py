@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import math
+import os
+import select
 import signal
 import sys
 import threading
@@ -55,6 +58,33 @@ def _until_signal():
     return stop
 
 
+def wait_to_start(stop: threading.Event) -> bool:
+    """``--start-paused``: wait for Enter on stdin (a terminal user's key) or SIGUSR1 (a script's), True then;
+    False on Ctrl-C or SIGTERM. Stdin at its end (``< /dev/null``, a service) leaves SIGUSR1 alone."""
+    go = threading.Event()
+    signal.signal(signal.SIGUSR1, lambda *_: go.set())
+    try:
+        fd = sys.stdin.fileno() if sys.stdin is not None else -1
+    except (OSError, ValueError):
+        fd = -1
+    log(f"paused: press Enter to start (or kill -USR1 {os.getpid()})" if fd >= 0 else
+        f"paused: kill -USR1 {os.getpid()} to start (no stdin to press Enter on)")
+    while not go.is_set() and not stop.is_set():
+        if fd < 0:
+            go.wait(0.1)
+            continue
+        try:
+            ready = select.select([fd], [], [], 0.1)[0]
+            data = os.read(fd, 4096) if ready else None
+        except OSError:
+            data = b""
+        if data:
+            go.set()
+        elif data == b"":  # the end of stdin: no Enter will come
+            fd = -1
+    return go.is_set() and not stop.is_set()
+
+
 def cmd_record(args) -> int:
     from launcher.cli import camera_from_args, fail
     camera = camera_from_args(args)
@@ -88,8 +118,15 @@ def cmd_record(args) -> int:
 
 def cmd_replay(args) -> int:
     from launcher.cli import fail
-    if args.rate <= 0:
-        fail(f"--rate {args.rate}: must be positive")
+    if not (math.isfinite(args.rate) and args.rate > 0):
+        fail(f"--rate {args.rate}: must be a positive number")
+    if not (math.isfinite(args.start) and args.start >= 0):
+        fail(f"--start-offset {args.start}: must be a number of seconds >= 0")
+    try:
+        topic_filter(args.topics)
+        topic_filter(args.exclude_topics, "--exclude-topics")
+    except RecordingError as exc:
+        fail(str(exc))
     if not Path(args.file).is_file():
         fail(f"recording {args.file}: no such file")
     stop = _until_signal()
@@ -102,7 +139,8 @@ def cmd_replay(args) -> int:
             log(f"no graph answered on {args.prefix}graph: publishing the messages as recorded")
         viewer = replay_viewer(args, session, graph)
         n = replay(args.file, session, args.topics, args.rate, args.fast, args.loop, args.start, args.prefix,
-                   running=lambda: not stop.is_set(), graph=graph)
+                   running=lambda: not stop.is_set(), graph=graph, exclude=args.exclude_topics) \
+            if not args.start_paused or wait_to_start(stop) else 0
     except RecordingError as exc:
         fail(str(exc))
     finally:
@@ -187,6 +225,8 @@ def add_commands(sub) -> None:
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--camera", help="ROS camera_info YAML, for the Foxglove image annotations")
     cam.add_argument("--intrinsics", help="fx,fy,cx,cy (no distortion)")
+    from launcher.cli import add_rectified_option
+    add_rectified_option(p)
     p.set_defaults(func=cmd_record)
 
     p = sub.add_parser("replay", help="publish a recording's messages into a running graph")
@@ -195,13 +235,19 @@ def add_commands(sub) -> None:
     p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
     p.add_argument("--prefix", default="moped/", help="the graph's topic prefix (where it reports finished frames)")
     pace = p.add_mutually_exclusive_group()
-    pace.add_argument("--rate", type=float, default=1.0, help="speed factor over the recorded timing")
+    pace.add_argument("-r", "--rate", type=float, default=1.0,
+                      help="speed factor over the recorded timing (2: twice as fast)")
     pace.add_argument("--fast", action="store_true",
                       help="as fast as the graph finishes frames (a few in flight), not the recorded timing")
-    p.add_argument("--loop", action="store_true", help="start over at the end, until Ctrl-C")
-    p.add_argument("--start", type=float, default=0.0, metavar="SECONDS", help="skip the first SECONDS")
+    p.add_argument("-l", "--loop", action="store_true", help="start over at the end, until Ctrl-C")
+    p.add_argument("--start-offset", "--start", dest="start", type=float, default=0.0, metavar="SECONDS",
+                   help="skip the recording's first SECONDS (from its first message)")
     p.add_argument("--topics", nargs="+", default=[], metavar="PATTERN",
-                   help="replay only topics matching these zenoh key expressions")
+                   help="replay only topics matching these zenoh key expressions (as recorded)")
+    p.add_argument("--exclude-topics", nargs="+", default=[], metavar="PATTERN",
+                   help="leave out topics matching these zenoh key expressions (after --topics)")
+    p.add_argument("--start-paused", action="store_true",
+                   help="connect, then wait: Enter on the terminal (or SIGUSR1, from a script) starts the replay")
     from launcher.graph import add_foxglove_options
     add_foxglove_options(p, "the replayed frames and the graph's results")
     p.add_argument("--foxglove-wait", type=float, default=0.0, metavar="S",
