@@ -212,8 +212,8 @@ def test_more_faults_that_only_a_camera_info_can_have(tmp_path):
     stereo = (FIXTURES / "stereo_left_calibration.yaml").read_text()
     assert "rectification_matrix.data is a stereo rectification, but projection_matrix.data" in \
         fault(stereo[:stereo.index("projection_matrix")])
-    assert "k is all zero: an uncalibrated camera" in fault(re.sub(r"k:\n(- .*\n){9}", "k: [0, 0, 0, 0, 0, 0, 0, 0, 0]\n",
-                                                                   (FIXTURES / "mono_echo.yaml").read_text()))
+    zero_k = re.sub(r"k:\n(- .*\n){9}", "k: [0, 0, 0, 0, 0, 0, 0, 0, 0]\n", (FIXTURES / "mono_echo.yaml").read_text())
+    assert "k is all zero: an uncalibrated camera" in fault(zero_k)
     assert "missing field camera_matrix.data (9 numbers; or k, as ros2 topic echo prints it)" in fault("height: 4\n")
 
 
