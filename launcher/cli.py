@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import os
 import sys
 import time
@@ -14,7 +13,7 @@ from common.camera import Camera, CameraError, load_camera, parse_intrinsics
 from common.config import ConfigError, DetectorConfig, MATCHER_MODES, parse_set_options
 from common.features import ImageError, read_image
 from common.models import ModelError, load_database, read_model, write_native_model
-from common.pipeline import Detection, Detector
+from common.pipeline import Detector, format_result
 
 
 # Modules that add their own subcommands: add_commands(subparsers) for top-level commands,
@@ -82,22 +81,6 @@ def load_models_or_fail(path: str):
     if not db.models:
         fail(f"model database {path}: no loadable models")
     return db
-
-
-def format_result(image: str, objects: list[Detection], timings_ms: dict, latency_ms: float,
-                  as_json: bool, by: dict | None = None) -> str:
-    """One image's result: the original MOPED's text form, or exactly one JSON line (with ``by``, which
-    process ran each stage, when the graph made it)."""
-    if as_json:
-        line = {"image": image, "objects": [o.to_json() for o in objects], "latency_ms": round(latency_ms, 3),
-                "timings_ms": {k: round(v, 3) for k, v in timings_ms.items()}}
-        return json.dumps(line if by is None else {**line, "by": by})
-    lines = [f"{image}: Found {len(objects)} objects"]
-    for o in objects:
-        t, q = o.tvec, o.quaternion
-        lines.append(f"  {o.model}  translation [{t[0]:.6g} {t[1]:.6g} {t[2]:.6g}]  "
-                     f"quaternion [{q[0]:.6g} {q[1]:.6g} {q[2]:.6g} {q[3]:.6g}]  score {o.score:.2f}")
-    return "\n".join(lines)
 
 
 def cmd_detect(args) -> int:
