@@ -211,3 +211,21 @@ def test_moped_replay_foxglove_serves_the_graphs_results_of_the_replayed_frames(
         assert views["/moped/timing"]["image"] == result["image"]
         assert_poses(views, result["objects"])
         assert len(views["/moped/annotations"]["points"]) == len(result["objects"])  # the graph's models, fetched
+
+
+def test_the_shipped_layout_shows_the_served_channels():
+    """recordings/foxglove-layout.json (Foxglove's exported-layout form): every topic it names is a channel the
+    view serves (and a recording holds), every panel of its tree is configured, and it shows each view."""
+    layout = json.loads((ROOT / "recordings" / "foxglove-layout.json").read_text())
+
+    def panels(node):
+        return [node] if isinstance(node, str) else panels(node["first"]) + panels(node["second"])
+    assert sorted(panels(layout["layout"])) == sorted(layout["configById"])
+    named = set()
+    for config in layout["configById"].values():
+        image = config.get("imageMode", {})
+        named |= {image[k] for k in ("imageTopic", "calibrationTopic") if k in image}
+        named |= set(image.get("annotations", {})) | set(config.get("topics", {}))
+        named |= {p["value"].split(".")[0] for p in config.get("paths", [])}
+        named |= {config["topicPath"].split(".")[0]} if "topicPath" in config else set()
+    assert named == set(CHANNELS) - {"/tf"}  # transforms need no topic: every panel reads them
