@@ -216,7 +216,8 @@ def run(spec: NodeSpec) -> None:
     wait_s = float(spec.options.get("wait_s", 0.0))
     if wait_s > 0:
         log(spec.node, f"waiting up to {wait_s:g} s for a Foxglove client before the frames start")
-        if not server.wait_watched(wait_s, lambda: node.running):
+        watched = server.wait_watched(wait_s, lambda: node.running)
+        if node.running and not watched:
             log(spec.node, "no Foxglove client subscribed: starting anyway")
         elif node.running:
             time.sleep(0.2)  # the rest of its subscriptions, sent in the same breath
