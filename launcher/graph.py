@@ -270,7 +270,10 @@ class Graph:
         stop = self._stopping
         previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
-            self.start()
+            try:
+                self.start()
+            except KeyboardInterrupt:  # Ctrl-C or SIGTERM while starting: a clean stop all the same
+                return 0
             supervisor = Supervisor(self)
             while not stop.is_set() and not supervisor.finished():
                 supervisor.step()
