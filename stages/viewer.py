@@ -54,7 +54,7 @@ def check_address(text: str) -> tuple[str, int]:
 
 
 class _Subscriptions(ServerListener):
-    """Counts the clients' subscriptions; ``changed`` is set on each one."""
+    """The clients' subscriptions (client id, channel id); ``last``: when the latest came (monotonic)."""
 
     def __init__(self):
         self.active: set[tuple[int, int]] = set()
