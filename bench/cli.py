@@ -1,12 +1,16 @@
 """``moped bench rotation|zoom|movie|scale|all [--quick] [--json] [--out DIR]``: the paper's benchmarks."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
-from .paper import BENCHMARKS, FULL, QUICK, Sizes, progress
+from common.config import ConfigError, DetectorConfig, parse_set_options
+
+from .paper import BENCHMARKS, FULL, QUICK, Sizes, progress, select_modes
 from .report import machine, write_report
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -44,6 +48,23 @@ def run(names: list[str], sizes: Sizes, out: Path, as_json: bool = False, quick:
     return path
 
 
+def scale_sizes(sizes: Sizes, args) -> Sizes:
+    """``sizes`` with the scale benchmark's ``--sizes``, ``--modes``, ``--set`` and ``--jobs`` applied."""
+    changes = {"jobs": max(1, args.jobs)}
+    if args.sizes:
+        counts = [int(c) for c in args.sizes.split(",") if c.strip()]
+        if not counts or min(counts) < 1:
+            raise ValueError(f"--sizes wants model counts such as 100,1000, got '{args.sizes}'")
+        changes["scale_db"] = counts
+    if args.modes:
+        changes["scale_modes"] = [m.strip() for m in args.modes.split(",") if m.strip()]
+        select_modes(changes["scale_modes"])  # an unknown name is refused before anything runs
+    if args.set and args.benchmark == "scale":
+        changes["scale_overrides"] = parse_set_options(args.set)
+        DetectorConfig().with_overrides(changes["scale_overrides"])  # refused here when wrong
+    return dataclasses.replace(sizes, **changes)
+
+
 def cmd_bench(args) -> int:
     if args.benchmark == "accuracy":
         from .accuracy import cmd_accuracy
@@ -56,7 +77,12 @@ def cmd_bench(args) -> int:
         return cmd_scaling(args)
     names = list(BENCHMARKS) if args.benchmark == "all" else [args.benchmark]
     out = Path(args.out) if args.out else RESULTS / ("quick" if args.quick else "")
-    path = run(names, QUICK if args.quick else FULL, out, args.json, args.quick)
+    try:
+        sizes = scale_sizes(QUICK if args.quick else FULL, args)
+    except (ValueError, ConfigError) as exc:
+        print(f"moped bench: {exc}", file=sys.stderr)
+        return 2
+    path = run(names, sizes, out, args.json, args.quick)
     if not args.json:
         print(path.read_text())
     return 0
@@ -72,9 +98,14 @@ def add_commands(subparsers) -> None:
                    help="accuracy: 'held-out' (1000-1007), 'tuning' (0-7), or e.g. '1000-1015' or '3,5' "
                         "(seeds from 1000 on are held out); sfm: 'held-out' (1000-1001), 'tuning' (0-1), or a list")
     p.add_argument("--scenes", type=int, default=4, help="accuracy: scenes per seed")
-    p.add_argument("--jobs", type=int, default=1, help="accuracy: worlds run side by side in this many processes")
+    p.add_argument("--jobs", type=int, default=1, help="accuracy: worlds run side by side in this many processes; "
+                                                       "scale: card models built this many at a time")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="accuracy: a detector parameter, as for moped detect")
+                   help="accuracy, scale: a detector parameter, as for moped detect (e.g. matching.index=ivf-hnsw)")
+    p.add_argument("--sizes", help="scale: database sizes in models, e.g. 100,1000 (default 20,50,100,200; "
+                                   "10,30 with --quick)")
+    p.add_argument("--modes", help="scale: matching modes, e.g. moped-k4,posesec (moped: k = 4, 30 and 90; "
+                                   "default every mode)")
     p.add_argument("--quick", action="store_true", help="a small version of each benchmark (minutes)")
     p.add_argument("--json", action="store_true", help="one JSON object per line per measurement")
     p.add_argument("--out", help="folder for REPORT.md, results.json and plots "

@@ -23,8 +23,10 @@ from common.camera import load_camera
 from common.config import DetectorConfig
 from common.features import read_image
 from common.models import load_database
+from common import matching
 from common.pipeline import Detector
 
+from .card_cache import card_database as cached_card_database
 from .detectors import BinaryDetector, single_pass
 from .metrics import Score, score
 from .data import EXAMPLE, ROOT
@@ -47,6 +49,10 @@ class Sizes:
     rotation_db: int = 100
     resolutions: list = field(default_factory=lambda: list(RESOLUTIONS))
     scale_db: list = field(default_factory=lambda: [20, 50, 100, 200])
+    scale_scene_models: int = 20   # the scale images hold the first models only (at most the smallest database)
+    scale_modes: list | None = None  # names for ``select_modes``; None: every mode
+    scale_overrides: dict = field(default_factory=dict)  # more configuration for every scale mode (--set)
+    jobs: int = 1                    # card models built at a time (worker processes)
     scale_images: int = 2
     scale_resolution: tuple = (1400, 1050)
     zoom_distances: list = field(default_factory=lambda: [1.1, 1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3])
@@ -61,8 +67,23 @@ class Sizes:
 
 FULL = Sizes()
 QUICK = Sizes(rotation_images=2, rotation_db=40, resolutions=[(1000, 750), (500, 375)], scale_db=[10, 30],
+              scale_scene_models=10,
               scale_images=1, scale_resolution=(1000, 750), zoom_distances=[1.1, 0.7, 0.3], movie_frames=6,
               movie_db=30, movie_subset=2, real_modes=False, repeats=1)
+
+
+def select_modes(names: list[str] | None) -> list[tuple[str, dict]]:
+    """The ``MODES`` named: a matcher mode (``moped`` is all three k), or one row as ``moped-k4`` / ``moped k=4``."""
+    if not names:
+        return list(MODES)
+    out = []
+    for name in names:
+        rows = [(label, o) for label, o in MODES if name in (label, label.replace(" k=", "-k"), o["matching.mode"])]
+        if not rows:
+            choices = sorted({o["matching.mode"] for _, o in MODES} | {label.replace(" k=", "-k") for label, _ in MODES})
+            raise ValueError(f"unknown scale mode '{name}' (choose from {', '.join(choices)})")
+        out += [r for r in rows if r not in out]
+    return out
 
 
 def progress(text: str) -> None:
@@ -131,7 +152,9 @@ def bench_scale(sz: Sizes, emit) -> dict:
     """Fig. 5 and Fig. 13 (right): the same images (models from the smallest database only), growing database."""
     size = sz.scale_resolution
     camera = camera_for(size)
-    small = min(sz.scale_db)
+    small = min(sz.scale_scene_models, *sz.scale_db)
+    modes = select_modes(sz.scale_modes)
+    matching.build_progress = progress  # an index build at 1,000 models takes minutes
     frames = []
     for i in range(sz.scale_images):
         rng = np.random.default_rng([77, i])
@@ -139,10 +162,10 @@ def bench_scale(sz: Sizes, emit) -> dict:
         frames.append(render(rotation_cards(500 + i, 100, models), camera, 500 + i))
     rows = []
     for n in sz.scale_db:
-        db = card_database(n)
-        for label, overrides in MODES:
+        db = cached_card_database(n, jobs=sz.jobs, progress=progress)
+        for label, overrides in modes:
             progress(f"scale {n} models ({len(db.descriptors)} features), {label}")
-            config = DetectorConfig().with_overrides({**ROTATION_OVERRIDES, **overrides})
+            config = DetectorConfig().with_overrides({**ROTATION_OVERRIDES, **overrides, **sz.scale_overrides})
             t0 = time.perf_counter()
             detector = Detector(db, camera, config)
             build_ms = (time.perf_counter() - t0) * 1000
@@ -161,7 +184,7 @@ def bench_scale(sz: Sizes, emit) -> dict:
                    "match_ms": med(match), "latency_ms": med(lat), "matches": med(counts), **total.summary()}
             emit(row)
             rows.append(row)
-    return {"rows": rows}
+    return {"rows": rows, "scene_models": small, "overrides": sz.scale_overrides}
 
 
 def bench_zoom(sz: Sizes, emit) -> dict:

@@ -53,6 +53,8 @@ def checks(results: dict) -> list[tuple[str, str, str, bool | None]]:
         growth = sizes[-1] / sizes[0]
         for mode, bound in (("moped k=4", 2.0), ("moped k=30", 2.0), ("posesec", None)):
             t = {r["db_models"]: r["match_ms"] for r in rows if r["mode"] == mode}
+            if sizes[0] not in t or sizes[-1] not in t:  # not run (moped bench scale --modes)
+                continue
             ratio = t[sizes[-1]] / t[sizes[0]]
             target = f"<= {bound:.0f}x for 10x" if bound else "about linear (~10x for 10x)"
             met = None if growth < 10 else (ratio <= bound if bound else ratio >= 0.5 * growth)
@@ -119,7 +121,8 @@ def _section_scale(s: dict) -> list[str]:
     rows = s["rows"]
     return ["## Matching modes against database size (Fig. 5, Fig. 13 right)", "",
             f"The same {rows[0]['images']} Rotation image(s) at {rows[0]['resolution']} (100 instances of the "
-            f"smallest database's models), matched against growing databases. Matching time and latency are medians.",
+            f"first {s.get('scene_models', 20)} models), matched against growing databases. Matching time and latency "
+            f"are medians.",
             "", *_table(["models", "features", "mode", "index build ms", "match ms", "latency ms", "matches",
                          "recall", "precision"],
                         [[r["db_models"], r["db_features"], r["mode"], r["build_ms"], r["match_ms"], r["latency_ms"],

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 MATCHER_MODES = ("moped", "simple", "posesec", "brute", "exact", "opencl")
-SEARCH_INDEXES = ("hnsw", "kdtree")
+SEARCH_INDEXES = ("hnsw", "hnsw-pq", "ivf-hnsw", "kdtree")
 
 
 class ConfigError(ValueError):
@@ -50,8 +50,11 @@ class MatchingConfig:
     GPU, else the first device).
     ``index``: the approximate search behind ``moped`` and ``simple``: ``hnsw`` (a navigable small-world
     graph, faiss; ``hnsw_m`` links per node, ``hnsw_ef_build`` / ``hnsw_ef`` candidates kept while building
-    / searching) or ``kdtree`` (the paper's randomised kd-trees, FLANN; ``trees``, ``checks``, which
-    ``posesec`` uses too).
+    / searching), ``hnsw-pq`` (the same graph over product-quantised codes of ``pq_bytes`` bytes, its
+    ``rerank`` best candidates re-ranked by exact distance), ``ivf-hnsw`` (an inverted file of ``ivf_nlist``
+    lists, 0: about 4 sqrt(rows), whose centroids an HNSW graph searches; ``ivf_nprobe`` lists scanned,
+    descriptors as bytes) or ``kdtree`` (the paper's randomised kd-trees, FLANN; ``trees``, ``checks``, which
+    ``posesec`` uses too). README, "Matching at 1,000 models", measures them.
     ``ratio`` bounds the *squared* distance ratio d1^2 / d2^2, as the original does; in ``moped`` mode
     the second neighbour is a different point: one of the same model within ``same_point_m`` (metres)
     of the nearest is the same point again.
@@ -64,6 +67,10 @@ class MatchingConfig:
     hnsw_m: int = 16
     hnsw_ef_build: int = 80
     hnsw_ef: int = 10
+    pq_bytes: int = 32
+    rerank: int = 16
+    ivf_nlist: int = 0
+    ivf_nprobe: int = 8
     trees: int = 4
     checks: int = 64
     threads: int = 2

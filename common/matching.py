@@ -62,8 +62,8 @@ class MatchIndex:
     """Search structures over one database, built once (at 20k features: kd-trees ~85 ms, the graph ~1 s).
 
     Every process builds the same structure for the same database, so finds the same neighbours: FLANN's
-    randomised kd-trees draw from OpenCV's RNG, seeded before each build; the HNSW graph is built on one
-    thread from faiss' fixed level seed (a build on several threads inserts in a racy order).
+    randomised kd-trees draw from OpenCV's RNG, seeded before each build; the faiss indexes are trained on
+    one thread from fixed seeds and built by faiss' deterministic graph build (``_search_index``).
     """
 
     def __init__(self, db: ModelDatabase, config: MatchingConfig):
@@ -71,10 +71,10 @@ class MatchIndex:
         self.config = config
         self._pool = ThreadPoolExecutor(max(1, config.threads)) if config.threads > 1 else None
         if config.mode in ("moped", "simple") and len(db.descriptors):
-            if config.index == "hnsw":
+            if config.index in GRAPH_INDEXES:
                 self._codes = _database_rows(db)  # uint8: the exact distances need no float copy
-                rows, self._inv_rows = integer_rows(self._codes)
-                self._graph = _hnsw_graph(rows, config.hnsw_m, config.hnsw_ef_build)
+                self._inv_rows = _inverse_norms(self._codes)
+                self._graph = _search_index(self._codes, config)
             else:
                 self._tree = self._build(db.descriptors)
         elif config.mode == "posesec":
@@ -102,7 +102,7 @@ class MatchIndex:
         """k nearest database rows (Q, k) of the image's uint8 ``descriptors``, with their squared distances
         between unit descriptors (Q, k), from the shared index; rows are -1 where fewer were found."""
         k = min(k, len(self.db.descriptors))
-        if self.config.index == "hnsw":
+        if self.config.index in GRAPH_INDEXES:
             return self._graph_knn(descriptors, k)
         checks = dict(checks=self.config.checks)
         queries = normalized_descriptors(descriptors)
@@ -112,18 +112,25 @@ class MatchIndex:
     def _graph_knn(self, descriptors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """The HNSW search runs on the integer descriptors (whose norms are all 512 +- 0.3%, so it finds the
         same neighbours); the distances between unit descriptors are then computed exactly, as ``brute``
-        does, and each query's neighbours sorted by them."""
+        does, and each query's neighbours sorted by them. ``hnsw-pq`` and ``ivf-hnsw`` fetch ``rerank``
+        candidates by their approximate distances and keep the k nearest by exact distance."""
         import faiss
         queries, inv_queries = integer_rows(descriptors)
         faiss.omp_set_num_threads(max(1, self.config.threads))
-        params = faiss.SearchParametersHNSW(efSearch=max(self.config.hnsw_ef, k))
-        _, rows = self._graph.search(queries, k, params=params)
+        config = self.config
+        fetch = k if config.index == "hnsw" else min(max(k, config.rerank), len(self._codes))
+        if config.index == "ivf-hnsw":
+            params = faiss.SearchParametersIVF(nprobe=config.ivf_nprobe, quantizer_params=faiss.SearchParametersHNSW(
+                efSearch=max(2 * config.ivf_nprobe, 16)))
+        else:
+            params = faiss.SearchParametersHNSW(efSearch=max(config.hnsw_ef, fetch))
+        _, rows = self._graph.search(queries, fetch, params=params)
         found = rows >= 0
         safe = np.where(found, rows, 0)
         dots = np.einsum("qd,qkd->qk", queries, self._codes[safe].astype(np.float32))
         dists = 2.0 - 2.0 * (dots * inv_queries[:, None]) * self._inv_rows[safe]
         dists = np.where(found, np.maximum(dists, 0.0), np.inf).astype(np.float32)
-        order = np.argsort(dists, axis=1, kind="stable")
+        order = np.argsort(dists, axis=1, kind="stable")[:, :k]
         return np.take_along_axis(np.where(found, rows, -1), order, axis=1), np.take_along_axis(dists, order, axis=1)
 
     def two_nearest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -160,40 +167,122 @@ def _database_rows(db: ModelDatabase) -> np.ndarray:
     return np.concatenate([m.descriptors for m in db.models] or [np.zeros((0, 128), np.uint8)])
 
 
-def _hnsw_graph(rows: np.ndarray, m: int, ef_build: int) -> "faiss.IndexHNSWSQ":
-    """The HNSW graph (faiss, ``m`` links per node) over float32 rows of integer descriptors, stored as
-    bytes (``QT_8bit_direct``: exact for 0..255, a quarter of the memory traffic of floats). Built on one
-    thread, so that it is the same in every process, and cached on disk by the rows' content (``_index_file``:
-    a process or restart that finds it pays a file read, not the ~1 s per 20k features of building it); the
-    last few are kept in memory too."""
+GRAPH_INDEXES = ("hnsw", "hnsw-pq", "ivf-hnsw")  # the faiss indexes behind ``knn`` (``kdtree`` is FLANN's)
+BUILD_CHUNK = 1 << 18  # rows converted to float32 and added to an index at a time
+build_progress = None  # a callable taking one line of text, told how an index build goes (benchmarks set it)
+
+
+def _inverse_norms(codes: np.ndarray) -> np.ndarray:
+    """``integer_rows(codes)[1]`` (the same bits), without a float32 copy of all the rows."""
+    out = np.empty(len(codes), np.float32)
+    for a in range(0, len(codes), BUILD_CHUNK):
+        norms = np.linalg.norm(codes[a:a + BUILD_CHUNK].astype(np.float32), axis=1)
+        norms[norms == 0] = 1.0
+        out[a:a + BUILD_CHUNK] = 1.0 / norms
+    return out
+
+
+def ivf_lists(rows: int, nlist: int = 0) -> int:
+    """The inverted file's list count: ``nlist``, or the power of two nearest 4 sqrt(rows) (at most rows / 39,
+    so that k-means has 39 points a centroid, and at least 1)."""
+    if nlist > 0:
+        return nlist
+    return int(max(1, min(2 ** round(np.log2(4 * np.sqrt(max(rows, 1)))), rows // 39)))
+
+
+def _index_name(digest: str, shape: tuple, config: MatchingConfig) -> str:
+    """The cache file name of ``config.index`` over rows of ``digest``: the rows' hash and shape, the index's
+    parameters and faiss's version (whose file format it is)."""
+    import faiss
+    rows = f"{digest}-{shape[0]}x{shape[1]}"
+    m, ef = config.hnsw_m, config.hnsw_ef_build
+    if config.index == "hnsw":
+        name = f"hnsw-{rows}-m{m}-ef{ef}"
+    elif config.index == "hnsw-pq":
+        name = f"hnswpq-{rows}-pq{config.pq_bytes}-m{m}-ef{ef}"
+    else:
+        name = f"ivfhnsw-{rows}-nlist{ivf_lists(shape[0], config.ivf_nlist)}"
+    return f"{name}-faiss{faiss.__version__}"
+
+
+def _search_index(codes: np.ndarray, config: MatchingConfig):
+    """The faiss index ``config.index`` over the uint8 database rows ``codes``, searched on their integer
+    values (float32):
+
+    - ``hnsw``: the HNSW graph (``hnsw_m`` links per node) over the rows stored as bytes (``QT_8bit_direct``:
+      exact for 0..255, a quarter of the memory traffic of floats);
+    - ``hnsw-pq``: the same graph over product-quantised codes of ``pq_bytes`` bytes (256 centroids per
+      sub-vector), for less memory traffic; ``_graph_knn`` re-ranks its candidates exactly;
+    - ``ivf-hnsw``: an inverted file (``ivf_lists`` k-means centroids, found by an HNSW graph over them) of the
+      rows as bytes; ``ivf_nprobe`` lists are scanned.
+
+    The same in every process: trained on one thread from fixed seeds and a fixed sample (every 1 in n rows),
+    rows added ``BUILD_CHUNK`` at a time on ``threads`` threads, as faiss 1.16's graph build is deterministic
+    (lock-free, whatever the thread count: ``hnsw_add_vertices_deterministic``; an older faiss, whose
+    threads insert in a racy order, builds on one). Cached on disk by the rows' content and the index's
+    parameters (``_index_name``: a process or restart that finds it pays a memory map, not the minutes of
+    building it at a million rows); the last few are kept in memory too."""
     import faiss  # here, not at the top: a stage that only imports Matches need not load faiss (+18 MiB)
-    digest = hashlib.sha1(np.ascontiguousarray(rows).data).hexdigest()
-    key = (digest, rows.shape, m, ef_build)
-    if key not in _GRAPHS:
-        path = _index_file(digest, rows.shape, m, ef_build)
-        graph = _read_index(path, rows.shape)
+    codes = np.ascontiguousarray(codes)
+    digest = hashlib.sha1(codes.data).hexdigest()
+    name = _index_name(digest, codes.shape, config)
+    if name not in _GRAPHS:
+        path = cache_dir() / "indexes" / name
+        graph = _read_index(path, codes.shape)
         if graph is None:
             threads = faiss.omp_get_max_threads()
-            faiss.omp_set_num_threads(1)
             try:
-                graph = faiss.IndexHNSWSQ(rows.shape[1], faiss.ScalarQuantizer.QT_8bit_direct, m)
-                graph.hnsw.efConstruction = ef_build
-                graph.train(rows)
-                graph.add(rows)
+                graph = _build_index(codes, config, name)
             finally:
                 faiss.omp_set_num_threads(threads)
             _write_index(graph, path)
         if len(_GRAPHS) >= 4:
             _GRAPHS.pop(next(iter(_GRAPHS)))
-        _GRAPHS[key] = graph
-    return _GRAPHS[key]
+        _GRAPHS[name] = graph
+    return _GRAPHS[name]
 
 
-def _index_file(digest: str, shape: tuple, m: int, ef_build: int) -> Path:
-    """Where the HNSW graph of these rows is cached: the user's cache, keyed by the rows' hash, the graph's
-    parameters and faiss's version (whose file format it is)."""
+def build_threads(config: MatchingConfig) -> int:
+    """Threads that add rows to an index: ``matching.threads`` where faiss builds the same graph on any number."""
     import faiss
-    return cache_dir() / "indexes" / f"hnsw-{digest}-{shape[0]}x{shape[1]}-m{m}-ef{ef_build}-faiss{faiss.__version__}"
+    return max(1, config.threads) if hasattr(faiss, "hnsw_add_vertices_deterministic") else 1
+
+
+def _build_index(codes: np.ndarray, config: MatchingConfig, name: str):
+    import faiss
+    import time
+    n, d = codes.shape
+    say = build_progress or (lambda text: None)
+    if config.index == "hnsw":
+        graph = faiss.IndexHNSWSQ(d, faiss.ScalarQuantizer.QT_8bit_direct, config.hnsw_m)
+        graph.hnsw.efConstruction = config.hnsw_ef_build
+        sample = codes[:1]
+    elif config.index == "hnsw-pq":
+        if d % config.pq_bytes:
+            raise ValueError(f"matching.pq_bytes must divide the descriptor length {d}, got {config.pq_bytes}")
+        graph = faiss.IndexHNSWPQ(d, config.pq_bytes, config.hnsw_m)
+        graph.hnsw.efConstruction = config.hnsw_ef_build
+        sample = codes[::max(1, n // 65536)]
+    else:
+        nlist = ivf_lists(n, config.ivf_nlist)
+        quantizer = faiss.IndexHNSWFlat(d, 32)
+        graph = faiss.IndexIVFScalarQuantizer(quantizer, d, nlist, faiss.ScalarQuantizer.QT_8bit_direct)
+        graph.own_fields = True
+        quantizer.this.disown()  # the IVF index owns (and frees, and writes) its quantiser
+        graph.cp.max_points_per_centroid = 64
+        sample = codes[::max(1, n // (64 * nlist))]
+    t0 = time.perf_counter()
+    say(f"index {name[:60]}...: training on {len(sample)} rows")
+    faiss.omp_set_num_threads(1)  # k-means and BLAS: their sums could depend on the thread count
+    graph.train(sample.astype(np.float32))
+    faiss.omp_set_num_threads(build_threads(config))
+    for a in range(0, n, BUILD_CHUNK):
+        graph.add(codes[a:a + BUILD_CHUNK].astype(np.float32))
+        done = min(n, a + BUILD_CHUNK)
+        if n > BUILD_CHUNK:
+            elapsed = time.perf_counter() - t0
+            say(f"index: {done}/{n} rows added, {elapsed:.0f} s, about {elapsed / done * (n - done):.0f} s left")
+    return graph
 
 
 def _read_index(path: Path, shape: tuple):
@@ -220,7 +309,8 @@ def _write_index(graph, path: Path) -> None:
         partial = path.with_name(f".{path.name}.{os.getpid()}")
         faiss.write_index(graph, str(partial))
         os.replace(partial, path)
-        cached = sorted(path.parent.glob("hnsw-*"), key=lambda p: p.stat().st_mtime, reverse=True)
+        cached = sorted((p for p in path.parent.iterdir() if p.name.split("-")[0] in _INDEX_KINDS),
+                        key=lambda p: p.stat().st_mtime, reverse=True)
         for old in cached[CACHED_INDEXES:]:
             old.unlink(missing_ok=True)
     except (OSError, RuntimeError):
@@ -228,6 +318,7 @@ def _write_index(graph, path: Path) -> None:
 
 
 CACHED_INDEXES = 16
+_INDEX_KINDS = ("hnsw", "hnswpq", "ivfhnsw")
 
 
 def _ratio_pass(d1: np.ndarray, d2: np.ndarray, ratio: float) -> np.ndarray:
