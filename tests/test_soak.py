@@ -19,6 +19,7 @@ def test_soak_core_completes_every_frame_with_identical_detections_per_repeated_
     assert result.mismatched == [] and result.printed_mismatched == []
     assert set(result.objects.values()) == {3}  # every image: the three cards
     assert_same([result.first_printed[str(p)] for p in images], in_process(models, camera, images))
-    # RSS was sampled for the launcher and every stage process (what the benchmark reports)
-    stages = sum(n.replicas for n in load_dataflow(DEFAULT_DATAFLOW).nodes if n.stage != "source")
+    # RSS was sampled for the launcher and every stage process (what the benchmark reports), the source
+    # (which relays the frames from outside) included
+    stages = sum(n.replicas for n in load_dataflow(DEFAULT_DATAFLOW).nodes)
     assert len(result.samples[-1][1]) == 1 + stages and all(result.samples[-1][1].values())
