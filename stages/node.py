@@ -203,14 +203,25 @@ class Inbox:
         self._cv = threading.Condition()
         self.dropped = 0
 
-    def _full(self, size: int) -> bool:
+    def _full(self, item, size: int) -> bool:
         return bool(self._items) and (len(self._items) >= self.max_items or self._bytes + size > self.max_bytes)
+
+    def _oldest_to_drop(self, item) -> int:
+        """Where the message to drop for ``item`` waits (``drop-oldest``): the oldest."""
+        return 0
+
+    def _counted(self, item, change: int) -> None:
+        """Called with +1 as ``item`` comes in, -1 as it leaves (for subclasses that bound parts of it)."""
 
     def put(self, item, size: int) -> None:
         with self._cv:
-            while self._full(size):
+            while self._full(item, size):
                 if self.policy == "drop-oldest":
-                    self._bytes -= self._items.popleft()[1]
+                    at = self._oldest_to_drop(item)
+                    old, old_size = self._items[at]
+                    del self._items[at]
+                    self._bytes -= old_size
+                    self._counted(old, -1)
                     self.dropped += 1
                 elif self._stopped.is_set():
                     return
@@ -218,6 +229,7 @@ class Inbox:
                     self._cv.wait(0.2)
             self._items.append((item, size))
             self._bytes += size
+            self._counted(item, +1)
             self._cv.notify_all()
 
     def get(self, timeout: float):
@@ -229,6 +241,7 @@ class Inbox:
                 return None
             item, size = self._items.popleft()
             self._bytes -= size
+            self._counted(item, -1)
             self._cv.notify_all()
             return item
 

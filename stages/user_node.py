@@ -62,36 +62,16 @@ class InputInbox(Inbox):
         self.limits = limits
         self.waiting: collections.Counter = collections.Counter()
 
-    def _full_for(self, input_id: str, size: int) -> bool:
-        return bool(self._items) and (self.waiting[input_id] >= self.limits.get(input_id, 1)
+    def _full(self, item, size: int) -> bool:
+        return bool(self._items) and (self.waiting[item[2]] >= self.limits.get(item[2], 1)
                                       or self._bytes + size > self.max_bytes)
 
-    def put(self, item, size: int) -> None:
-        input_id = item[2]
-        with self._cv:
-            while self._full_for(input_id, size):
-                if self.policy == "drop-oldest":  # the input's oldest message (the oldest of all, for bytes)
-                    at = next((i for i, (it, _) in enumerate(self._items) if it[2] == input_id), 0)
-                    (old, old_size) = self._items[at]
-                    del self._items[at]
-                    self._bytes -= old_size
-                    self.waiting[old[2]] -= 1
-                    self.dropped += 1
-                elif self._stopped.is_set():
-                    return
-                else:
-                    self._cv.wait(0.2)
-            self._items.append((item, size))
-            self._bytes += size
-            self.waiting[input_id] += 1
-            self._cv.notify_all()
+    def _oldest_to_drop(self, item) -> int:
+        """The input's oldest message (the oldest of all, when it is the bytes that are full)."""
+        return next((i for i, (it, _) in enumerate(self._items) if it[2] == item[2]), 0)
 
-    def get(self, timeout: float):
-        with self._cv:
-            item = super().get(timeout)  # the condition's lock is re-entrant
-            if item is not None:
-                self.waiting[item[2]] -= 1
-            return item
+    def _counted(self, item, change: int) -> None:
+        self.waiting[item[2]] += change
 
 
 class Node:
