@@ -146,20 +146,49 @@ def wait_for(what: str, condition, timeout: float, diagnostics):
         time.sleep(0.05)
 
 
-@needs_real_data
-def test_a_remote_worker_cut_off_mid_run_has_its_work_reassigned_and_rejoins_when_its_link_returns(
-        tmp_path, netns_link):
-    link = netns_link
+def real_frames_and_flow(tmp_path, repeats):
+    """The real frames ``repeats`` times over (symlinks), and a dataflow with one local coarse worker (its id
+    is then plain "coarse")."""
     frames = tmp_path / "frames"
     frames.mkdir()
-    images = [frames / f"{r}_{p.name}" for r in range(REPEATS) for p in sorted(IMAGES.glob("*.jpg"))]
+    images = [frames / f"{r}_{p.name}" for r in range(repeats) for p in sorted(IMAGES.glob("*.jpg"))]
     for path in images:
         path.symlink_to(IMAGES / path.name.split("_", 1)[1])
-    # One local coarse worker (the id is then plain "coarse") beside the remote one: both get clusters.
     flow = yaml.safe_load((ROOT / "dataflow.yaml").read_text())
     next(n for n in flow["nodes"] if n["id"] == "coarse")["replicas"] = 1
     flow_file = tmp_path / "dataflow.yaml"
     flow_file.write_text(yaml.safe_dump(flow))
+    return frames, images, flow_file
+
+
+def stop_remote_and_graph(remote, launch, grace=15):
+    """SIGTERM the remote process (SIGKILL after ``grace`` s) and the launch, whatever state they are in."""
+    if remote is not None and remote.poll() is None:
+        remote.send_signal(signal.SIGTERM)
+        try:
+            remote.wait(grace)
+        except subprocess.TimeoutExpired:
+            remote.kill()
+            remote.wait()
+    if launch.proc.poll() is None:
+        launch.proc.send_signal(signal.SIGTERM)
+        launch.proc.communicate(timeout=30)
+
+
+def assert_in_process(results, images):
+    """The results are the real frames' in-process detections, in order (no frame lost, none dropped)."""
+    reference = dict(zip(sorted(p.name for p in IMAGES.glob("*.jpg")),
+                         in_process(MODELS, load_camera(CAMERA), sorted(IMAGES.glob("*.jpg")))))
+    assert [r["image"] for r in results] == [str(p) for p in images]
+    assert_same(results, [reference[p.name.split("_", 1)[1]] for p in images])
+
+
+@needs_real_data
+def test_a_remote_worker_cut_off_mid_run_has_its_work_reassigned_and_rejoins_when_its_link_returns(
+        tmp_path, netns_link):
+    link = netns_link
+    # One local coarse worker beside the remote one: both get clusters.
+    frames, images, flow_file = real_frames_and_flow(tmp_path, REPEATS)
 
     launch = Launch(str(flow_file), "--models", str(MODELS), "--camera", str(CAMERA),
                     "--source", f"images:{frames}", "--listen", f"tcp/{link.host_ip}:0")
@@ -213,22 +242,10 @@ def test_a_remote_worker_cut_off_mid_run_has_its_work_reassigned_and_rejoins_whe
     finally:
         if watch is not None:
             watch.close()
-        if worker is not None and worker.poll() is None:
-            worker.send_signal(signal.SIGTERM)
-            try:
-                worker.wait(10)
-            except subprocess.TimeoutExpired:
-                worker.kill()
-                worker.wait()
-        if launch.proc.poll() is None:
-            launch.proc.send_signal(signal.SIGTERM)
-            launch.proc.communicate(timeout=30)
+        stop_remote_and_graph(worker, launch, grace=10)
     print("\n".join(timeline))
 
-    reference = dict(zip(sorted(p.name for p in IMAGES.glob("*.jpg")),
-                         in_process(MODELS, load_camera(CAMERA), sorted(IMAGES.glob("*.jpg")))))
-    assert [r["image"] for r in results] == [str(p) for p in images]
-    assert_same(results, [reference[p.name.split("_", 1)[1]] for p in images])
+    assert_in_process(results, images)
     assert gone - cut < 8.0, f"the cut link was noticed after {gone - cut:.1f} s (lease 3 s)\n{diagnostics()}"
     assert all("reassigned to coarse" in line for line in reassigned), diagnostics()
     left_frames = [int(line.split("frame ")[1].split(":")[0]) for line in reassigned]
@@ -284,15 +301,7 @@ REMOTE = ["extraction/remote-extraction", "matching/remote-matching", "coarse/re
 def test_a_remote_stage_all_with_no_files_gives_in_process_results_loses_no_frame_when_cut_off_and_rejoins(
         tmp_path, netns_link):
     link = netns_link
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    images = [frames / f"{r}_{p.name}" for r in range(2 * REPEATS) for p in sorted(IMAGES.glob("*.jpg"))]
-    for path in images:
-        path.symlink_to(IMAGES / path.name.split("_", 1)[1])
-    flow = yaml.safe_load((ROOT / "dataflow.yaml").read_text())
-    next(n for n in flow["nodes"] if n["id"] == "coarse")["replicas"] = 1
-    flow_file = tmp_path / "dataflow.yaml"
-    flow_file.write_text(yaml.safe_dump(flow))
+    frames, images, flow_file = real_frames_and_flow(tmp_path, 2 * REPEATS)
     # The second host: an empty working directory and an empty cache (no model files, no camera file).
     remote_home = tmp_path / "remote-host"
     (remote_home / "cache").mkdir(parents=True)
@@ -346,22 +355,10 @@ def test_a_remote_stage_all_with_no_files_gives_in_process_results_loses_no_fram
     finally:
         if watch is not None:
             watch.close()
-        if remote is not None and remote.poll() is None:
-            remote.send_signal(signal.SIGTERM)
-            try:
-                remote.wait(15)
-            except subprocess.TimeoutExpired:
-                remote.kill()
-                remote.wait()
-        if launch.proc.poll() is None:
-            launch.proc.send_signal(signal.SIGTERM)
-            launch.proc.communicate(timeout=30)
+        stop_remote_and_graph(remote, launch)
     print("\n".join(timeline))
 
-    reference = dict(zip(sorted(p.name for p in IMAGES.glob("*.jpg")),
-                         in_process(MODELS, load_camera(CAMERA), sorted(IMAGES.glob("*.jpg")))))
-    assert [r["image"] for r in results] == [str(p) for p in images]  # no frame lost, none dropped
-    assert_same(results, [reference[p.name.split("_", 1)[1]] for p in images])
+    assert_in_process(results, images)  # no frame lost, none dropped
     assert any("moped[source]: remote-extraction left: frames " in line for line in launch.stderr), diagnostics()
     by = [r["by"] for r in results]
     assert any(b["extraction"] == "remote-extraction" for b in by) and \
