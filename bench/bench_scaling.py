@@ -44,7 +44,7 @@ from pathlib import Path
 
 import zenoh
 
-from bench.data import EXAMPLE, RESULTS, ROOT, progress, pyplot
+from bench.data import EXAMPLE, RESULTS, ROOT, progress, pyplot, stop_process
 from common.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
 from common.topics import Topics
 from launcher.demo import ensure_demo
@@ -396,21 +396,10 @@ def measure(frames: int = 36, warmup: int = 10, window: int = 8, data: str = "au
     finally:
         stop.set()
         for proc in attached.values():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-                try:
-                    proc.wait(15)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+            stop_process(proc, signal.SIGINT)
         if session is not None:
             session.close()
-        if launch.poll() is None:
-            launch.terminate()
-            try:
-                launch.wait(15)
-            except subprocess.TimeoutExpired:
-                launch.kill()
-                launch.wait()
+        stop_process(launch)
 
 
 def summarise(label: str, n_ex: int, n_ma: int, timed: list, seconds: float, cpu: dict) -> dict:

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from bench.data import RESULTS, ROOT, progress, pyplot
+from bench.data import RESULTS, ROOT, progress, pyplot, stop_process
 from common.camera import Camera
 from common.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
 from common.topics import Topics
@@ -273,13 +273,7 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
     finally:
         if session is not None:
             session.close()
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc)
 
 
 def slope_kib_per_1000(samples: list, name: str, after: int) -> float:

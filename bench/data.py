@@ -1,5 +1,7 @@
 """What the benchmarks share: where the real MOPED data is (beside the clone, never copied in), where
 results go, progress lines and plotting."""
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -31,3 +33,14 @@ def pyplot():
         progress("matplotlib not installed: no plot (pip install -e '.[bench]')")
         return None
     return plt
+
+
+def stop_process(proc: subprocess.Popen, sig: int = signal.SIGTERM, grace: float = 15.0) -> None:
+    """Send ``sig`` to a process still running, SIGKILL it after ``grace`` seconds, and reap it."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
