@@ -91,29 +91,31 @@ def test_a_worker_killed_mid_run_has_its_clusters_reassigned_and_every_frame_com
         "".join(launch.stderr)
 
 
+def demo_with_worker_signalled(tmp_path, times, coarse, worker, sig):
+    """The demo's images ``times`` over through a graph with the coarse node's settings ``coarse``, ``sig``
+    sent to ``worker`` when it is first given clusters; asserts the results are the in-process pipeline's
+    and returns the launch."""
+    demo = ensure_demo()
+    (tmp_path / "in").mkdir()
+    images = repeated(sorted(demo.images.iterdir()), times, tmp_path / "in")
+    launch = Launch(dataflow_with(tmp_path, coarse=coarse), "--models", str(demo.models),
+                    "--intrinsics", "700,700,320,240", "--source", f"images:{tmp_path / 'in'}")
+    results = results_with_worker_signalled(launch, worker, sig)
+    assert_same(results, in_process(demo.models, demo.camera, images))
+    return launch
+
+
 def test_a_hung_worker_with_a_live_token_has_its_clusters_reassigned_after_the_deadline(tmp_path):
     # SIGSTOP freezes the worker the moment it is given clusters; its token stays live until its session's
     # lease (3 s) runs out, so the 1 s deadline is what must move its clusters.
-    demo = ensure_demo()
-    (tmp_path / "in").mkdir()
-    images = repeated(sorted(demo.images.iterdir()), 3, tmp_path / "in")
-    launch = Launch(dataflow_with(tmp_path, coarse={"timeout_s": 1}), "--models", str(demo.models),
-                    "--intrinsics", "700,700,320,240", "--source", f"images:{tmp_path / 'in'}")
-    results = results_with_worker_signalled(launch, "coarse.0", signal.SIGSTOP)
-    assert_same(results, in_process(demo.models, demo.camera, images))
+    launch = demo_with_worker_signalled(tmp_path, 3, {"timeout_s": 1}, "coarse.0", signal.SIGSTOP)
     late = [line for line in launch.stderr if "worker coarse.0 gave no result in 1 s" in line]
     assert late and all("reassigned to coarse.1" in line for line in late), "".join(launch.stderr)
 
 
 def test_the_clusters_of_the_only_worker_killed_wait_for_its_restart_and_every_frame_completes(tmp_path):
-    demo = ensure_demo()
-    (tmp_path / "in").mkdir()
-    images = repeated(sorted(demo.images.iterdir()), 2, tmp_path / "in")
-    launch = Launch(dataflow_with(tmp_path, coarse={"replicas": 1}), "--models", str(demo.models),
-                    "--intrinsics", "700,700,320,240", "--source", f"images:{tmp_path / 'in'}")
     # No other coarse worker: its unanswered clusters wait, and go to the restarted worker when it joins.
-    results = results_with_worker_signalled(launch, "coarse", signal.SIGKILL)
-    assert_same(results, in_process(demo.models, demo.camera, images))
+    launch = demo_with_worker_signalled(tmp_path, 2, {"replicas": 1}, "coarse", signal.SIGKILL)
     stderr = "".join(launch.stderr)
     assert "worker coarse left and no coarse worker is live" in stderr and "clusters wait for one" in stderr, stderr
     assert any("waited for a worker (coarse joined)" in line and "reassigned to coarse" in line
