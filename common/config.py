@@ -195,9 +195,6 @@ class DetectorConfig:
             raise ConfigError(f"unknown matching index '{config.matching.index}' (choose from {', '.join(SEARCH_INDEXES)})")
         return config
 
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
 
 def _coerce(kind: type, value: Any, name: str) -> Any:
     try:
