@@ -31,7 +31,6 @@ def run(spec: NodeSpec) -> None:
     node, config, camera = Node(spec), spec.detector_config(), spec.camera_model()
     process = spec.options.get("worker_id", spec.node)
     node.subscribe(node.topics.frames(process), Frame)
-    node.announce()
 
     def on_frame(topic: str, frame: Frame) -> None:
         start = time.time()
@@ -51,7 +50,10 @@ def run(spec: NodeSpec) -> None:
                  FeaturesMsg(frame.frame_id, frame.name, features.xy, features.descriptors, {"extract": ms},
                              stamp(frame.stamps, "extract", start), {"extraction": process}))
 
-    node.announce(node.topics.worker_alive("extraction", process))  # subscribed: frames may come
+    # subscribed: frames may come. The stage token last: the launcher, which waits for it, starts the source
+    # only when the source will see this process among the live ones
+    node.announce(node.topics.worker_alive("extraction", process))
+    node.announce()
     node.run(on_frame)
 
 

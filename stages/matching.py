@@ -19,7 +19,6 @@ def run(spec: NodeSpec) -> None:
     node = node or Node(spec)
     process = spec.options.get("worker_id", spec.node)
     node.subscribe(node.topics.features(process), FeaturesMsg)
-    node.announce()
 
     def on_features(topic: str, msg: FeaturesMsg) -> None:
         start = time.time()
@@ -30,7 +29,10 @@ def run(spec: NodeSpec) -> None:
                                                  {**msg.timings_ms, "match": ms}, stamp(msg.stamps, "match", start),
                                                  {**msg.by, "matching": process}))
 
-    node.announce(node.topics.worker_alive("matching", process))  # subscribed: features may come
+    # subscribed: features may come. The stage token last: the launcher, which waits for it, starts the source
+    # only when the source will see this process among the live ones
+    node.announce(node.topics.worker_alive("matching", process))
+    node.announce()
     node.run(on_features)
 
 
