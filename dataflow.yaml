@@ -6,7 +6,7 @@ zenoh:
   # credentials: graph.credentials  # user:password lines: only these users may join (README, Access)
 models: null                     # a folder of model files; null = the embedded demo's cards
 camera: null                     # ROS camera_info YAML; null = the demo's camera
-config:                          # DetectorConfig overrides (common/config.py holds the paper's defaults)
+config:                          # DetectorConfig overrides (common/detect/config.py holds the paper's defaults)
   seed: 0
 nodes:
   - id: source

@@ -32,13 +32,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.builders import build_box_model, build_cylinder_model, build_planar_model, box_faces
-from common.config import DetectorConfig
-from common.geometry import matrix_to_rvec, rvec_to_matrix
-from common.models import Model, ModelDatabase
-from common.pipeline import Detection, Detector
-from common.render import Box, Cylinder, Placement
-from common.synthetic import card_texture
+from common.detect.geometry import box_faces
+from common.models.builders import build_box_model, build_cylinder_model, build_planar_model
+from common.detect.config import DetectorConfig
+from common.detect.geometry import matrix_to_rvec, rvec_to_matrix
+from common.models.database import Model, ModelDatabase
+from common.detect.pipeline import Detection, Detector
+from common.scenes.render import Box, Cylinder, Placement
+from common.scenes.synthetic import card_texture
 
 from .data import RESULTS, progress, pyplot
 from .metrics import MIN_VISIBLE, TOLERANCE_M, TOLERANCE_REL, pair_one_to_one, rotation_error_deg
@@ -104,7 +105,7 @@ def crops(pic: np.ndarray, count: int, rng) -> list[np.ndarray]:
 
 
 def card_faces(seed: int, count: int, rng) -> list[np.ndarray]:
-    """``count`` card faces: 3/5 from ``bench.scenes.card_face``, 1/5 from ``common.synthetic.card_texture``
+    """``count`` card faces: 3/5 from ``bench.scenes.card_face``, 1/5 from ``common.scenes.synthetic.card_texture``
     (words, another style), 1/5 cut from one picture (look-alikes)."""
     n_pic = count // 5
     n_words = count // 5
@@ -518,7 +519,7 @@ def cmd_accuracy(args) -> int:
     suites = list(SUITES) if args.suite == "all" else [args.suite]
     config = DetectorConfig()
     if args.set:
-        from common.config import parse_set_options
+        from common.detect.config import parse_set_options
         config = config.with_overrides(parse_set_options(args.set))
     out = Path(args.out) if args.out else RESULTS / ("accuracy" if all(is_held_out(s) for s in seeds) else "accuracy-tuning")
     path, _ = run(suites, seeds, out, config, args.scenes, args.jobs)

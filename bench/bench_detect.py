@@ -18,12 +18,12 @@ import time
 
 import cv2
 
-from common.camera import load_camera
-from common.config import DetectorConfig, MATCHER_MODES
-from common.features import extract_features, read_image, to_gray
-from common.matching import MatchIndex, match_features
-from common.models import load_database
-from common.pipeline import STEPS, Detector
+from common.detect.camera import load_camera
+from common.detect.config import DetectorConfig, MATCHER_MODES
+from common.detect.features import extract_features, read_image, to_gray
+from common.detect.matching import MatchIndex, match_features
+from common.models.database import load_database
+from common.detect.pipeline import STEPS, Detector
 from bench.data import EXAMPLE, RESULTS, run_on_real_data, progress, pyplot
 from bench.paper import real_recall
 

@@ -24,11 +24,11 @@ from pathlib import Path
 import cv2
 import yaml
 
-from common.camera import load_camera
-from common.config import DetectorConfig
-from common.features import read_image
-from common.models import load_database
-from common.pipeline import Detector
+from common.detect.camera import load_camera
+from common.detect.config import DetectorConfig
+from common.detect.features import read_image
+from common.models.database import load_database
+from common.detect.pipeline import Detector
 from bench.data import EXAMPLE, RESULTS, ROOT, run_on_real_data, progress, pyplot
 
 

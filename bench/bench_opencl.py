@@ -21,12 +21,12 @@ import time
 import cv2
 import numpy as np
 
-from common.camera import load_camera
-from common.config import MatchingConfig
-from common.features import extract_features, read_image, to_gray
-from common.matching import MatchIndex, match_features
-from common.models import Model, ModelDatabase, load_database
-from common.opencl_matching import choose_device
+from common.detect.camera import load_camera
+from common.detect.config import MatchingConfig
+from common.detect.features import extract_features, read_image, to_gray
+from common.detect.matching import MatchIndex, match_features
+from common.models.database import Model, ModelDatabase, load_database
+from common.detect.opencl_matching import choose_device
 from bench.data import EXAMPLE, RESULTS, progress, pyplot
 
 MODES = ("moped", "posesec", "brute", "exact", "opencl")

@@ -83,8 +83,8 @@ def child(args) -> int:
     t_start = float(args.spawned)
     t0 = time.time()
     from bench.card_cache import card_database
-    from common.config import DetectorConfig
-    from common.matching import MatchIndex
+    from common.detect.config import DetectorConfig
+    from common.detect.matching import MatchIndex
     t_import = time.time()
     db = card_database(args.size, verify=False)
     t_db = time.time()
@@ -113,8 +113,8 @@ def run_child(size: int, overrides: dict, cache_root: Path) -> dict:
 
 def index_name(codes: np.ndarray, overrides: dict) -> str:
     import hashlib
-    from common.config import DetectorConfig
-    from common.matching import _index_name
+    from common.detect.config import DetectorConfig
+    from common.detect.matching import _index_name
     config = DetectorConfig().with_overrides(overrides).matching
     return _index_name(hashlib.sha1(np.ascontiguousarray(codes).data).hexdigest(), codes.shape, config)
 
@@ -168,7 +168,7 @@ def processes(sizes, variants, codes_of, cache: Path, history: dict) -> list[dic
 def exact_neighbours(queries: np.ndarray, codes: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The exact k nearest rows (Q, k) and their squared unit distances, as ``MatchIndex.exact_knn`` ranks them
     (by distance, then row), in row chunks."""
-    from common.matching import _inverse_norms, integer_rows
+    from common.detect.matching import _inverse_norms, integer_rows
     q, inv_q = integer_rows(queries)
     best_d = np.full((len(q), k), np.inf, np.float32)
     best_r = np.full((len(q), k), -1, np.int64)
@@ -202,10 +202,10 @@ def in_process(sizes, variants, images: int, repeats: int, sample: int, jobs: in
     from bench.metrics import Score, score
     from bench.paper import ROTATION_OVERRIDES
     from bench.scenes import camera_for, render, rotation_cards
-    from common.config import DetectorConfig
-    from common.features import extract_features, to_gray
-    from common.matching import match_features
-    from common.pipeline import Detector
+    from common.detect.config import DetectorConfig
+    from common.detect.features import extract_features, to_gray
+    from common.detect.matching import match_features
+    from common.detect.pipeline import Detector
 
     camera = camera_for((1400, 1050))
     frames = []
@@ -349,8 +349,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=str(RESULTS))
     args = parser.parse_args(argv)
     from bench.card_cache import card_database
-    from common.matching import _database_rows
-    from common.models import cache_dir
+    from common.detect.matching import _database_rows
+    from common.models.database import cache_dir
     t0 = time.time()
     sizes = sorted(int(s) for s in args.sizes.split(","))
     variants = [v.strip() for v in args.variants.split(",")]

@@ -45,8 +45,8 @@ from pathlib import Path
 import zenoh
 
 from bench.data import EXAMPLE, RESULTS, ROOT, progress, pyplot, stop_process
-from common.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
-from common.topics import Topics
+from common.wire.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
+from common.wire.topics import Topics
 from launcher.demo import ensure_demo
 from stages.node import graph_info, session_config
 

@@ -35,9 +35,9 @@ import numpy as np
 import zenoh
 
 from bench.data import RESULTS, ROOT, progress, pyplot, stop_process
-from common.camera import Camera
-from common.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
-from common.topics import Topics
+from common.detect.camera import Camera
+from common.wire.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
+from common.wire.topics import Topics
 from launcher.demo import ensure_demo
 from stages.node import graph_info, session_config
 

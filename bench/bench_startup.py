@@ -28,8 +28,8 @@ import numpy as np
 import zenoh
 
 from bench.data import RESULTS, ROOT, progress, pyplot
-from common.models import Model, ModelDatabase, database_hash, load_database, snapshot_database
-from common.topics import Topics
+from common.models.database import Model, ModelDatabase, database_hash, load_database, snapshot_database
+from common.wire.topics import Topics
 from launcher.demo import ensure_demo
 from launcher.graph import free_endpoint
 from stages.node import NodeSpec, session_config

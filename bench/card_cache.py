@@ -21,9 +21,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common import builders, features
-from common.config import ExtractionConfig
-from common.models import ModelDatabase, cache_dir, read_native_model, write_native_model
+from common.models import builders
+
+from common.detect import features
+from common.detect.config import ExtractionConfig
+from common.models.database import ModelDatabase, cache_dir, read_native_model, write_native_model
 
 from . import scenes
 

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from common.config import ConfigError, DetectorConfig, parse_set_options
+from common.detect.config import ConfigError, DetectorConfig, parse_set_options
 
 from .paper import BENCHMARKS, FULL, QUICK, Sizes, progress, select_modes
 from .report import machine, write_report

@@ -11,16 +11,16 @@ import time
 import cv2
 import numpy as np
 
-from common.camera import Camera
-from common.clustering import cluster_matches
-from common.config import DetectorConfig
-from common.features import extract_features, to_gray
-from common.geometry import reprojection_errors_sq
-from common.matching import Matches, match_features
-from common.merging import filter_poses, merge_clusters
-from common.models import Model
-from common.pipeline import Detection, DetectionResult, Detector
-from common.pose import estimate_poses
+from common.detect.camera import Camera
+from common.detect.clustering import cluster_matches
+from common.detect.config import DetectorConfig
+from common.detect.features import extract_features, to_gray
+from common.detect.geometry import reprojection_errors_sq
+from common.detect.matching import Matches, match_features
+from common.detect.merging import filter_poses, merge_clusters
+from common.models.database import Model
+from common.detect.pipeline import Detection, DetectionResult, Detector
+from common.detect.pose import estimate_poses
 
 _FLANN_LSH = 6
 

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.geometry import rotation_angle_deg, rvec_to_matrix
-from common.pipeline import Detection
+from common.detect.geometry import rotation_angle_deg, rvec_to_matrix
+from common.detect.pipeline import Detection
 
 from .scenes import Instance
 

@@ -19,12 +19,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.camera import load_camera
-from common.config import DetectorConfig
-from common.features import read_image
-from common.models import load_database
-from common import matching
-from common.pipeline import Detector
+from common.detect.camera import load_camera
+from common.detect.config import DetectorConfig
+from common.detect.features import read_image
+from common.models.database import load_database
+from common.detect import matching
+from common.detect.pipeline import Detector
 
 from .card_cache import card_database as cached_card_database
 from .detectors import BinaryDetector, single_pass

@@ -16,12 +16,12 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from common.builders import build_planar_model
-from common.camera import Camera
-from common.geometry import matrix_to_rvec, rvec_to_matrix
-from common.models import Model, ModelDatabase
-from common.render import Box, Placement, render_box, render_cylinder
-from common.synthetic import CardPlacement, background, card_homography
+from common.models.builders import build_planar_model
+from common.detect.camera import Camera
+from common.detect.geometry import matrix_to_rvec, rvec_to_matrix
+from common.models.database import Model, ModelDatabase
+from common.scenes.render import Box, Placement, render_box, render_cylinder
+from common.scenes.synthetic import CardPlacement, background, card_homography
 
 TEXTURE_SIZE = (400, 300)
 DISTRACTOR_SEED = 1_000_000  # distractor faces are drawn from seeds far from the database's
@@ -214,7 +214,7 @@ def backdrop(seed: int, size: tuple[int, int]) -> np.ndarray:
 
 @dataclass
 class Solid:
-    """One box or can (``common.render`` shapes) in a scene; ``model`` is None for a distractor."""
+    """One box or can (``common.scenes.render`` shapes) in a scene; ``model`` is None for a distractor."""
     placement: Placement
     model: str | None
 

@@ -29,12 +29,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.camera import Camera
-from common.geometry import matrix_to_rvec, rotation_angle_deg, rvec_to_matrix
-from common.models import ModelDatabase
-from common.pipeline import Detector
-from common.render import Box, Cylinder, Plane, orbit_poses, room_photo
-from common.synthetic import card_texture
+from common.detect.camera import Camera
+from common.detect.geometry import matrix_to_rvec, rotation_angle_deg, rvec_to_matrix
+from common.models.database import ModelDatabase
+from common.detect.pipeline import Detector
+from common.scenes.render import Box, Cylinder, Plane, orbit_poses, room_photo
+from common.scenes.synthetic import card_texture
 
 from .accuracy import (HELD_OUT_FROM, build_solid, is_held_out, parse_seeds, random_box,
                        random_can, score_frame, solid_frames, tally, World)
@@ -177,7 +177,7 @@ def fit_to_surface(shape, points: np.ndarray, A: np.ndarray, b0: np.ndarray) -> 
 
 def build_world(seed: int, root: Path) -> tuple[list[PhotoSet], list[dict], list]:
     """Photograph and build every object of the world; the photo sets, their measurements, the models."""
-    from common.sfm import SfmError, build_sfm_model
+    from common.models.sfm import SfmError, build_sfm_model
     rng = np.random.default_rng([seed, 75])
     sets, rows, models = [], [], []
     for i, (kind, shape) in enumerate(world_objects(seed)):

@@ -9,11 +9,11 @@ import time
 from pathlib import Path
 from typing import NoReturn
 
-from common.camera import Camera, CameraError, load_camera, parse_intrinsics
-from common.config import ConfigError, DetectorConfig, MATCHER_MODES, parse_set_options
-from common.features import ImageError, read_image
-from common.models import ModelError, load_database, read_model, write_native_model
-from common.pipeline import Detector, format_result
+from common.detect.camera import Camera, CameraError, load_camera, parse_intrinsics
+from common.detect.config import ConfigError, DetectorConfig, MATCHER_MODES, parse_set_options
+from common.detect.features import ImageError, read_image
+from common.models.database import ModelError, load_database, read_model, write_native_model
+from common.detect.pipeline import Detector, format_result
 
 
 # Modules that add their own subcommands: add_commands(subparsers) for top-level commands,
@@ -90,7 +90,7 @@ def cmd_detect(args) -> int:
     config = config_from_args(args)
     detector = Detector(load_models_or_fail(args.models), camera, config)
     if args.overlay:
-        from common.overlay import draw_detections
+        from common.scenes.overlay import draw_detections
         Path(args.overlay).mkdir(parents=True, exist_ok=True)
     viewer = start_viewer(args)
     status = 0
@@ -156,7 +156,7 @@ def cmd_model_list(args) -> int:
 
 
 def cmd_model_build_planar(args) -> int:
-    from common.builders import build_planar_model
+    from common.models.builders import build_planar_model
     try:
         image = read_image(args.image)
         model = build_planar_model(image, args.width, args.name)

@@ -9,7 +9,7 @@ rejected with one line naming the key.
 
 Each input names the output it reads, ``node_id/output`` (or dora's long form ``{source: node_id/output,
 queue_size: N}``), and that output's zenoh key expression is what the reading process subscribes to
-(``output_topic``): a stage's output is its topic of ``common.topics`` (the point-to-point ones, frames and
+(``output_topic``): a stage's output is its topic of ``common.wire.topics`` (the point-to-point ones, frames and
 features, as a wildcard over their processes), the output ``o`` of a node of the user's own is
 ``PREFIX/nodes/<id>/<o>``. A node of the user's own has a ``path`` (a Python file, relative to the dataflow
 file), optional ``args`` (a list of strings, or one string split as a shell would) and ``env`` (a mapping of
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import zenoh
 
-from common.config import read_yaml
-from common.topics import SCALABLE, Topics
+from common.detect.config import read_yaml
+from common.wire.topics import SCALABLE, Topics
 
 # stage -> (its inputs as {name: producing stage/output}, its outputs)
 STAGES: dict[str, tuple[dict[str, str], list[str]]] = {
@@ -49,7 +49,7 @@ USER_STAGE = "user"
 USER_NODE_KEYS = {"id", "path", "args", "env", "inputs", "outputs", "queue_size", "queue_policy"}
 INPUT_KEYS = {"source", "queue_size"}
 NAME = re.compile(r"[A-Za-z0-9_-]+")  # a user node's id and output names: one chunk of a zenoh key
-# (stage, output) -> its topic (common.topics); frames and features go point to point, read with a wildcard
+# (stage, output) -> its topic (common.wire.topics); frames and features go point to point, read with a wildcard
 OUTPUT_TOPICS = {("source", "frames"): lambda t: t.frames("*"),
                  ("extraction", "features"): lambda t: t.features("*"),
                  ("matching", "matches"): lambda t: t.matches,
@@ -99,7 +99,7 @@ class Dataflow:
     models: str | None = None
     camera: str | None = None
     config: dict = field(default_factory=dict)
-    credentials: str | None = None  # a user:password file (common.access): only its users may join
+    credentials: str | None = None  # a user:password file (common.wire.access): only its users may join
     folder: str = ""  # the dataflow file's folder (absolute): where the user's own nodes run
 
     def node(self, stage: str) -> NodeDef:

@@ -11,10 +11,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.builders import build_planar_model
-from common.camera import Camera
-from common.models import cache_dir, write_native_model
-from common.synthetic import CardPlacement, card_texture, render_scene
+from common.models.builders import build_planar_model
+from common.detect.camera import Camera
+from common.models.database import cache_dir, write_native_model
+from common.scenes.synthetic import CardPlacement, card_texture, render_scene
 
 VERSION = "demo-v2"  # v2: models with simulated oblique views
 CAMERA = Camera(700.0, 700.0, 320.0, 240.0, width=640, height=480)

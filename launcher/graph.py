@@ -30,12 +30,12 @@ from pathlib import Path
 
 import zenoh
 
-from common.camera import Camera
-from common.config import ConfigError, DetectorConfig, parse_set_options
-from common.messages import (Detections, EndOfStream, FrameDropped, GraphInfo, MessageError, SinkProgress,
+from common.detect.camera import Camera
+from common.detect.config import ConfigError, DetectorConfig, parse_set_options
+from common.wire.messages import (Detections, EndOfStream, FrameDropped, GraphInfo, MessageError, SinkProgress,
                              StageRestarted, decode, encode)
-from common.models import ModelDatabase, database_hash, snapshot_database
-from common.topics import SCALABLE, Topics
+from common.models.database import ModelDatabase, database_hash, snapshot_database
+from common.wire.topics import SCALABLE, Topics
 from launcher.dataflow import USER_STAGE, Dataflow, DataflowError, NodeDef, load_dataflow
 from stages.node import ConnectError, HeldResults, JoinError, NodeSpec, open_client, session_config
 from stages.source import EXTERNAL
@@ -451,7 +451,7 @@ def add_foxglove_options(p, what: str = "the graph's frames and results") -> Non
 
 def check_credentials(path: str | None) -> None:
     """Fail with one line when a given credentials file is unusable (before any process starts)."""
-    from common.access import AccessError, read_credentials
+    from common.wire.access import AccessError, read_credentials
     from launcher.cli import fail
     if path:
         try:
@@ -474,7 +474,7 @@ def cmd_launch(args) -> int:
     check_credentials(flow.credentials)
     models, camera, source = args.models or flow.models, camera_from_args(args), args.source
     if camera is None and flow.camera:
-        from common.camera import CameraError, load_camera
+        from common.detect.camera import CameraError, load_camera
         try:
             camera = load_camera(flow.camera, rectified=args.rectified or None)
         except CameraError as exc:
@@ -492,7 +492,7 @@ def cmd_launch(args) -> int:
         check_source(source)
     except SourceError as exc:
         fail(str(exc))
-    from common.models import ModelError, load_database
+    from common.models.database import ModelError, load_database
     try:
         db, errors = load_database(str(models))  # once per run: the stages load its snapshot
     except ModelError as exc:
@@ -511,7 +511,7 @@ def cmd_launch(args) -> int:
     except ConfigError as exc:
         fail(f"{args.dataflow or DEFAULT_DATAFLOW}: config: {exc}")
     foxglove = foxglove_address(args)
-    from common.recording import RecordingError
+    from common.recording.mcap_file import RecordingError
     try:
         graph = Graph(flow, db, camera, overrides, source, args.json, args.frames, args.cv_threads,
                       args.record, args.live_fps, args.connect, foxglove, args.foxglove_wait,

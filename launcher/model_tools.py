@@ -4,8 +4,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from common.features import ImageError, read_image
-from common.models import write_native_model, write_xml_model
+from common.detect.features import ImageError, read_image
+from common.models.database import write_native_model, write_xml_model
 from launcher.cli import fail, load_models_or_fail
 
 
@@ -26,7 +26,8 @@ def report(model, out: Path, detail: str) -> None:
 
 
 def cmd_build_box(args) -> int:
-    from common.builders import BOX_FACE_NAMES, build_box_model
+    from common.detect.geometry import BOX_FACE_NAMES
+    from common.models.builders import build_box_model
     paths = args.faces.split(",")
     if len(paths) != 6:
         fail(f"--faces '{args.faces}': expected six images FRONT,BACK,LEFT,RIGHT,TOP,BOTTOM ('-' for none)")
@@ -40,7 +41,7 @@ def cmd_build_box(args) -> int:
 
 
 def cmd_build_cylinder(args) -> int:
-    from common.builders import build_cylinder_model
+    from common.models.builders import build_cylinder_model
     try:
         model = build_cylinder_model(read_image(args.label), args.radius, args.height, args.name)
     except (ImageError, ValueError) as exc:
@@ -50,8 +51,8 @@ def cmd_build_cylinder(args) -> int:
 
 
 def cmd_build_sfm(args) -> int:
-    from common.camera import load_camera, parse_intrinsics
-    from common.sfm import build_sfm_model
+    from common.detect.camera import load_camera, parse_intrinsics
+    from common.models.sfm import build_sfm_model
     try:
         camera = load_camera(args.camera) if args.camera else (parse_intrinsics(args.intrinsics) if args.intrinsics
                                                                 else None)
@@ -72,7 +73,7 @@ def find_model(models: str, name: str):
 
 def cmd_show(args) -> int:
     import cv2
-    from common.render import model_views
+    from common.scenes.render import model_views
     model = find_model(args.models, args.name)
     if not cv2.imwrite(args.out, model_views(model.points, model.bbox, model.name)):
         fail(f"{args.out}: cannot write the image (unknown extension or folder)")

@@ -1,21 +1,26 @@
-"""``moped record``, ``moped replay`` and ``moped trace info``: mcap recordings of a running graph
-(common.recording holds the recorder, the reader and the replayer; ``moped launch --record`` records too)."""
+"""``moped record``, ``moped replay`` and ``moped trace info``: mcap recordings of a running graph, and their
+zenoh side: ``LiveRecording`` (what a session receives, into a Recorder; ``moped launch --record`` uses it too)
+and ``replay`` (a recording's messages published again). The file format is common.recording.mcap_file's."""
 from __future__ import annotations
 
 import json
 import math
 import os
+import queue
 import select
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 import zenoh
 
-from common.camera import Camera
-from common.recording import LiveRecording, Recorder, RecordingError, percentiles, replay, topic_filter, trace_info
-from common.topics import Topics
+from common.detect.camera import Camera
+from common.recording.mcap_file import (MSGPACK, REPLAYABLE, Recorded, Recorder, RecordingError, RecordingReader,
+                                        percentiles, trace_info)
+from common.wire.messages import GraphInfo, MessageError, decode, restamp
+from common.wire.topics import Topics
 from stages.node import ConnectError, graph_info, open_client
 
 
@@ -42,7 +47,7 @@ def start_recording(session: zenoh.Session, out: str, prefix: str, topics: list[
 
 
 def _open_client(endpoint: str, credentials: str | None) -> zenoh.Session:
-    from common.access import AccessError
+    from common.wire.access import AccessError
     from launcher.cli import fail
     try:
         return open_client(endpoint, credentials)
@@ -159,7 +164,7 @@ def replay_viewer(args, session: zenoh.Session, graph):
     address = foxglove_address(args)
     if address is None:
         return None
-    from common.recording import RecordingReader
+    from common.recording.mcap_file import RecordingReader
     from stages.viewer import FoxgloveServer, LiveViewer
     camera, models = None, None
     if graph is not None and graph.camera:
@@ -259,3 +264,191 @@ def add_commands(sub) -> None:
     p = trace.add_parser("info", help="topics, message counts, duration, per-stage latency percentiles")
     p.add_argument("file", metavar="FILE")
     p.set_defaults(func=cmd_trace_info)
+
+
+class LiveRecording:
+    """Records what a zenoh session receives on ``keys`` until ``close``: samples queue up in zenoh's callback
+    (a full queue blocks it, so the graph waits rather than a message being lost) and one thread writes."""
+
+    def __init__(self, session: zenoh.Session, keys: list[str], recorder: Recorder, queue_size: int = 4096):
+        self.recorder = recorder
+        self.received = 0
+        self.error: str | None = None
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._last = time.monotonic()
+        self._thread = threading.Thread(target=self._write_loop, name="recorder", daemon=True)
+        self._thread.start()
+        self._subs = [session.declare_subscriber(k, self._on_sample) for k in keys]
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        self._last = time.monotonic()
+        self.received += 1
+
+    def _write_loop(self) -> None:
+        while True:
+            try:
+                item = self._queue.get(timeout=self.recorder.flush_s)
+            except queue.Empty:
+                item = ()
+            if item is None:
+                return
+            if self.error is not None:
+                continue  # keep draining, so that zenoh's callback never blocks for good
+            try:
+                if item:
+                    self.recorder.add(*item)
+                self.recorder.flush_if_due()
+            except OSError as exc:
+                self._fail(exc.strerror or str(exc))
+            except Exception as exc:  # whatever goes wrong, the graph must not wait on a dead writer
+                self._fail(f"{type(exc).__name__}: {exc}")
+
+    def _fail(self, fault: str) -> None:
+        """Stop writing (the file as it is); ``error`` says why, and how many messages the file keeps."""
+        self.recorder.discard()
+        self.error = (f"recording {self.recorder.path}: {fault}; the file keeps the first {self.recorder.saved} "
+                      f"messages")
+
+    def close(self, settle_s: float = 0.0) -> None:
+        """Stop once nothing has arrived for ``settle_s`` (at most 10 x that), write what is queued, finish the
+        file. RecordingError if writing failed."""
+        deadline = time.monotonic() + 10 * settle_s
+        while time.monotonic() - self._last < settle_s and time.monotonic() < deadline:
+            time.sleep(0.02)
+        for sub in self._subs:
+            sub.undeclare()
+        self._queue.put(None)
+        self._thread.join()
+        if self.error is None:
+            try:
+                self.recorder.close()
+            except OSError as exc:
+                self._fail(exc.strerror or str(exc))
+        if self.error is not None:
+            raise RecordingError(self.error)
+
+
+def topic_filter(patterns: list[str], flag: str = "--topics"):
+    """A predicate over topics: matches one of the zenoh key expressions ``patterns`` (all when empty); a
+    pattern that is no key expression is a RecordingError naming ``flag``."""
+    keys = []
+    for p in patterns:
+        try:
+            keys.append(zenoh.KeyExpr(p))
+        except zenoh.ZError:
+            raise RecordingError(f"{flag} '{p}': not a zenoh key expression") from None
+    return lambda topic: not keys or any(k.intersects(zenoh.KeyExpr(topic)) for k in keys)
+
+
+def _frame_id(rec: Recorded) -> int | None:
+    if rec.encoding != MSGPACK:
+        return None
+    try:
+        return decode(rec.data, rec.topic).frame_id
+    except MessageError:
+        return None
+
+
+class _Completions:
+    """Frames the graph has finished (detections or dropped): what paces a --fast replay and ends a replay."""
+
+    def __init__(self, session: zenoh.Session, prefix: str):
+        self.done: set[int] = set()
+        self.cond = threading.Condition()
+        topics = Topics(prefix)
+        self._subs = [session.declare_subscriber(k, self._on_sample) for k in (topics.detections, topics.dropped)]
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            frame_id = decode(sample.payload.to_bytes(), str(sample.key_expr)).frame_id
+        except MessageError:
+            return
+        with self.cond:
+            self.done.add(frame_id)
+            self.cond.notify_all()
+
+    def wait(self, sent: set[int], window: int, stall_s: float, running, strict: bool = True) -> None:
+        """Until fewer than ``window`` of ``sent`` are unfinished; after ``stall_s`` without progress,
+        RecordingError (``strict``) or return."""
+        with self.cond:
+            last, progress = len(self.done), time.monotonic()
+            while len(sent - self.done) >= max(window, 1) and running():
+                self.cond.wait(0.2)
+                if len(self.done) != last:
+                    last, progress = len(self.done), time.monotonic()
+                elif time.monotonic() - progress > stall_s:
+                    if not strict:
+                        return
+                    raise RecordingError(f"replay: no frame finished in {stall_s:.0f} s (is a graph that runs "
+                                         f"downstream of the replayed topics connected?)")
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: float = 1.0, fast: bool = False,
+           loop: bool = False, start_s: float = 0.0, prefix: str = "moped/", window: int = 4,
+           stall_s: float = 60.0, match_s: float = 10.0, linger_s: float = 5.0, running=lambda: True,
+           graph: GraphInfo | None = None, exclude: list[str] = ()) -> int:
+    """Publish a recording's dataflow messages (not its Foxglove views) on their topics (those matching
+    ``patterns``, all when empty, less those matching ``exclude``), from ``start_s`` seconds in (after the
+    recording's first message): at their recorded pace divided by ``rate``, or with ``fast`` as soon as fewer
+    than ``window`` frames are unfinished in the graph. Publishers block rather than drop; a topic's first
+    message waits up to ``match_s`` for a subscriber. Returns the messages published.
+
+    At the end it waits for the graph to finish the frames it sent (``--fast``: RecordingError after
+    ``stall_s`` without progress; otherwise up to ``linger_s`` without progress), and lingers a moment:
+    a zenoh session closed right after a put can lose that put on its way to some subscribers.
+    Into a running ``graph``, every message is re-stamped with its run id and database (else the graph's
+    stages drop them as another run's), and frames go to its ``input/frames``."""
+    wanted = topic_filter(list(patterns))
+    unwanted = topic_filter(list(exclude), "--exclude-topics") if exclude else (lambda topic: False)
+    completions, ingress = _Completions(session, prefix), Topics(prefix).ingress
+    publishers: dict[str, zenoh.Publisher] = {}
+    published, start_ns = 0, int(start_s * 1e9)
+    try:
+        while True:
+            first_ns = t0_ns = None
+            sent: set[int] = set()
+            wall0 = time.monotonic()
+            for rec in RecordingReader(path):
+                if not running():
+                    return published
+                first_ns = rec.log_ns if first_ns is None else first_ns
+                if rec.encoding not in REPLAYABLE or not wanted(rec.topic) or unwanted(rec.topic) \
+                        or rec.log_ns - first_ns < start_ns:
+                    continue
+                frame_id = _frame_id(rec)
+                if frame_id is not None and frame_id >= 0 and frame_id not in sent:
+                    if fast:
+                        completions.wait(sent, window, stall_s, running)
+                    sent.add(frame_id)
+                if not fast:
+                    t0_ns = rec.log_ns if t0_ns is None else t0_ns
+                    delay = wall0 + (rec.log_ns - t0_ns) / 1e9 / rate - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                # into a running graph, frames enter by its source (which picks the processes for them)
+                topic = ingress if graph is not None and rec.schema == "moped/Frame" else rec.topic
+                if topic not in publishers:
+                    publishers[topic] = session.declare_publisher(
+                        topic, congestion_control=zenoh.CongestionControl.BLOCK,
+                        reliability=zenoh.Reliability.RELIABLE)
+                    deadline = time.monotonic() + match_s
+                    while not publishers[topic].matching_status.matching and time.monotonic() < deadline:
+                        time.sleep(0.02)
+                publishers[topic].put(rec.data if graph is None or rec.encoding != MSGPACK
+                                      else restamp(rec.data, graph.run_id, graph.database_hash))
+                published += 1
+            completions.wait(sent, 1, stall_s if fast else linger_s, running, strict=fast)
+            with completions.cond:
+                completions.done.clear()
+            if not loop or not running():
+                return published
+    finally:
+        time.sleep(0.2)
+        completions.close()
+        for pub in publishers.values():
+            pub.undeclare()

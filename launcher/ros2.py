@@ -1,6 +1,6 @@
 """``moped export ros2 IN.mcap OUT_DIR``: a recording's frames and detections as a rosbag2 (mcap storage, cdr
 serialization, ``metadata.yaml`` beside it) that ``ros2 bag play`` plays; the topics and messages are
-common.ros2's. Written with rosbags' Writer (rosbag2 metadata version 9, ROS 2 Jazzy's; ``--bag-version 8``
+common.recording.ros2's. Written with rosbags' Writer (rosbag2 metadata version 9, ROS 2 Jazzy's; ``--bag-version 8``
 for Iron's), with its typestore's definitions and RIHS01 type hashes.
 
 Each frame's image (and camera info) and each frame's TF and detections are stamped, in their headers and as
@@ -22,10 +22,10 @@ from pathlib import Path
 
 import msgpack
 
-from common import ros2
-from common.camera import Camera, CameraError
-from common.messages import Detections, Frame, MessageError, decode
-from common.recording import MSGPACK, RecordingError, RecordingReader
+from common.recording import ros2
+from common.detect.camera import Camera, CameraError
+from common.wire.messages import Detections, Frame, MessageError, decode
+from common.recording.mcap_file import MSGPACK, RecordingError, RecordingReader
 
 
 class ExportError(ValueError):
@@ -54,7 +54,7 @@ def _database_of(data: bytes) -> str:
 
 def _snapshot_boxes(database: str) -> dict | None:
     """The boxes of the run's database snapshot in this user's cache, when it is there."""
-    from common.models import ModelError, cache_dir, load_database
+    from common.models.database import ModelError, cache_dir, load_database
     folder = cache_dir() / "databases" / database
     if not database or not folder.is_dir():
         return None

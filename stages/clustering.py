@@ -2,8 +2,8 @@
 import dataclasses
 import time
 
-from common.clustering import cluster_matches
-from common.messages import MatchesMsg, stamp
+from common.detect.clustering import cluster_matches
+from common.wire.messages import MatchesMsg, stamp
 from stages.node import Node, NodeSpec, WorkerPool, matches_from, stage_main
 
 

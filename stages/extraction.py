@@ -3,8 +3,8 @@ source sends it frames while its token is live) and sends the features to the ma
 names. Launched with the graph (``replicas``) or attached at run time (``moped worker --stage extraction``)."""
 import time
 
-from common.features import ImageError, check_pixels, decode_image, extract_features, to_gray
-from common.messages import FeaturesMsg, Frame, FrameDropped, stamp
+from common.detect.features import ImageError, check_pixels, decode_image, extract_features, to_gray
+from common.wire.messages import FeaturesMsg, Frame, FrameDropped, stamp
 from stages.node import Node, NodeSpec, log, stage_main
 
 import numpy as np

@@ -1,9 +1,9 @@
 """Stage 7, pose filtering: the fine hypotheses of a frame -> Detections."""
 import time
 
-from common.merging import filter_poses
-from common.messages import DetectionData, Detections, stamp
-from common.pipeline import to_detections
+from common.detect.merging import filter_poses
+from common.wire.messages import DetectionData, Detections, stamp
+from common.detect.pipeline import to_detections
 from stages.node import Node, NodeSpec, PassCollector, matches_from, stage_main
 
 

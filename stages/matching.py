@@ -3,9 +3,9 @@
 Launched with the graph (``replicas``) or attached at run time (``moped worker --stage matching``)."""
 import time
 
-from common.features import Features
-from common.matching import MatchIndex, match_features
-from common.messages import FeaturesMsg, MatchesMsg, stamp
+from common.detect.features import Features
+from common.detect.matching import MatchIndex, match_features
+from common.wire.messages import FeaturesMsg, MatchesMsg, stamp
 from stages.node import Node, NodeSpec, stage_main
 
 

@@ -2,8 +2,8 @@
 import dataclasses
 import time
 
-from common.merging import merge_clusters
-from common.messages import stamp
+from common.detect.merging import merge_clusters
+from common.wire.messages import stamp
 from stages.node import Node, NodeSpec, PassCollector, WorkerPool, matches_from, stage_main
 
 

@@ -30,13 +30,13 @@ from pathlib import Path
 
 import zenoh
 
-from common.access import login
-from common.camera import Camera
-from common.config import DetectorConfig
-from common.messages import (ClusterData, FrameDropped, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode,
+from common.wire.access import login
+from common.detect.camera import Camera
+from common.detect.config import DetectorConfig
+from common.wire.messages import (ClusterData, FrameDropped, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode,
                              encode)
-from common.scheduler import assign_clusters
-from common.topics import Topics
+from common.detect.scheduler import assign_clusters
+from common.wire.topics import Topics
 
 
 INBOX_MESSAGES_PER_FRAME = 16
@@ -50,7 +50,7 @@ def session_config(mode: str, listen: list[str] = (), connect: list[str] = (),
                    credentials: str | None = None) -> zenoh.Config:
     """A zenoh configuration with multicast scouting off: processes find each other only through the
     endpoints given (the launcher's listening router on loopback, by default). With a ``credentials``
-    file (common.access), a router admits only its users and a client logs in as its first."""
+    file (common.wire.access), a router admits only its users and a client logs in as its first."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -126,7 +126,7 @@ def open_client(endpoint: str, credentials: str | None = None, wait_s: float = C
 def graph_info(session: zenoh.Session, prefix: str = "moped/", wait_s: float = 10.0):
     """The running graph's GraphInfo (run id, database hash), asked of its launcher; ConnectError when no
     graph answers under ``prefix`` within ``wait_s``."""
-    from common.messages import GraphInfo
+    from common.wire.messages import GraphInfo
     key = Topics(prefix).graph
     deadline = time.time() + wait_s
     while time.time() < deadline:
@@ -159,9 +159,9 @@ class NodeSpec:
     models: str = ""
     camera: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)
-    credentials: str = ""  # a credentials file's path (common.access), when the graph needs a login
+    credentials: str = ""  # a credentials file's path (common.wire.access), when the graph needs a login
     run: str = ""  # the graph's run id: every message sent carries it, every message of another run is dropped
-    database: str = ""  # the model database's content hash (common.models.database_hash), likewise
+    database: str = ""  # the model database's content hash (common.models.database.database_hash), likewise
 
     def detector_config(self) -> DetectorConfig:
         return DetectorConfig().with_overrides(self.config)
@@ -171,7 +171,7 @@ class NodeSpec:
         ``models``, fetches it through ``session`` from the graph: stages.serving.fetch_database); JoinError
         when its content hash is not the run's: a process with another database must not join, or its model
         indices would name other models."""
-        from common.models import ModelError, database_hash, load_database
+        from common.models.database import ModelError, database_hash, load_database
         models = self.models
         if not models and session is not None:
             from stages.serving import fetch_database
@@ -378,7 +378,7 @@ class Node:
 
 
 class LiveSet:
-    """The ids of one scalable stage's live processes (common.topics.SCALABLE), from their liveliness tokens
+    """The ids of one scalable stage's live processes (common.wire.topics.SCALABLE), from their liveliness tokens
     ``alive/<run>/worker/<stage>/<id>``. ``on_leave(id)`` is called when a token goes: the process died, was
     killed, left (Ctrl-C undeclares it at once) or lost its link (the router notices within the lease);
     ``on_join(id)`` when one appears."""
@@ -406,7 +406,7 @@ class LiveSet:
 
 class WorkerPool:
     """The live RANSAC/LM workers of one pass, from their liveliness tokens, and the dispatch of a frame's
-    clusters to them with best-fit decreasing (common.scheduler).
+    clusters to them with best-fit decreasing (common.detect.scheduler).
 
     Work sent and not yet answered is remembered. When a worker's token disappears (it died, or its link
     did), or it has not answered within ``deadline_s`` (hung, with its token still live), its unanswered
@@ -638,11 +638,11 @@ class PassCollector:
     @staticmethod
     def hypotheses(state: dict) -> list:
         """The pass's hypotheses in cluster order, as the in-process pipeline lists them."""
-        from common.pose import Hypothesis
+        from common.detect.pose import Hypothesis
         return [Hypothesis(h.model, h.rvec, h.tvec, h.support, h.score)
                 for cid in state["plan"].cluster_ids for h in state["results"][cid]]
 
 
 def matches_from(msg):
-    from common.matching import Matches
+    from common.detect.matching import Matches
     return Matches(msg.query, msg.row, msg.model, msg.xy, msg.xyz)

@@ -1,5 +1,5 @@
 """The ROS 2 stage (``moped launch --ros2 [DOMAIN]``): the graph's frames and detections published on zenoh as
-rmw_zenoh publishes them (common.rmw_zenoh), as the four topics of common.ros2, so that a ROS 2 node on
+rmw_zenoh publishes them (common.wire.rmw_zenoh), as the four topics of common.recording.ros2, so that a ROS 2 node on
 rmw_zenoh (connected to the same router: ``moped launch --connect`` an rmw_zenohd) subscribes with no bridge.
 
 It appears to ROS 2 as the node ``/moped`` with four publishers. Each frame's image and camera info go out
@@ -13,8 +13,10 @@ from __future__ import annotations
 import collections
 import time
 
-from common import rmw_zenoh, ros2
-from common.messages import Detections, Frame, MessageError
+from common.wire import rmw_zenoh
+
+from common.recording import ros2
+from common.wire.messages import Detections, Frame, MessageError
 from stages.node import Node, NodeSpec, log, stage_main
 
 NODE_NAME = "moped"
@@ -43,7 +45,7 @@ class _Seen:
 def _boxes(spec: NodeSpec) -> dict:
     if not spec.models:
         return {}
-    from common.models import ModelError, load_database
+    from common.models.database import ModelError, load_database
     try:
         db, _ = load_database(spec.models)
     except ModelError as exc:

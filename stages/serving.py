@@ -33,7 +33,7 @@ from pathlib import Path, PurePosixPath
 import msgpack
 import zenoh
 
-from common.topics import Topics
+from common.wire.topics import Topics
 from stages.node import ConnectError, JoinError
 
 CHUNK_BYTES = 1 << 20  # the size of the chunks a client asks for (a test lowers it)
@@ -52,9 +52,9 @@ def blob_sha(data: bytes) -> str:
 
 
 def database_archive(folder: Path) -> bytes:
-    """The snapshot folder's model files (``common.models.snapshot_database``) as an uncompressed tar,
+    """The snapshot folder's model files (``common.models.database.snapshot_database``) as an uncompressed tar,
     byte-identical for the same files: names sorted, mtime, uid and gid 0, no user or group names, mode 644."""
-    from common.models import model_files
+    from common.models.database import model_files
     out = io.BytesIO()
     with tarfile.open(fileobj=out, mode="w", format=tarfile.PAX_FORMAT) as tar:
         for path in sorted(model_files(folder), key=lambda p: p.name):
@@ -203,7 +203,7 @@ def fetch_database(session: zenoh.Session, topics: Topics, database_hash: str, a
     """The run's model database as a folder of native files, ``cache_dir()/databases/<database_hash>``:
     the one already there, else the graph's archive ``archive_sha`` fetched, unpacked beside it and renamed
     into place once it is checked to be that database (JoinError, one line, if it is not)."""
-    from common.models import ModelError, cache_dir, database_hash as content_hash, load_database
+    from common.models.database import ModelError, cache_dir, database_hash as content_hash, load_database
     if not DATABASE_HASH.fullmatch(database_hash or ""):
         raise JoinError(f"graph at {topics.graph}: '{database_hash}' is not a database hash")
     folder = cache_dir() / "databases" / database_hash

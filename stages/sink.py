@@ -12,13 +12,13 @@ from __future__ import annotations
 import sys
 import time
 
-from common.messages import Detections, EndOfStream, FrameDropped, SinkProgress
-from common.pipeline import Detection
+from common.wire.messages import Detections, EndOfStream, FrameDropped, SinkProgress
+from common.detect.pipeline import Detection
 from stages.node import HeldResults, Node, NodeSpec, log, stage_main
 
 
 def run(spec: NodeSpec) -> None:
-    from common.pipeline import format_result
+    from common.detect.pipeline import format_result
     node = Node(spec)
     as_json = bool(spec.options.get("json"))
     end_token = spec.options.get("end_token", "")

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import cv2
 
-from common.features import ImageError, check_image_file, quietly, read_image_file
-from common.messages import EndOfStream, Frame, FrameDropped, MatchesMsg, MessageError, StageRestarted, decode
+from common.detect.features import ImageError, check_image_file, quietly, read_image_file
+from common.wire.messages import EndOfStream, Frame, FrameDropped, MatchesMsg, MessageError, StageRestarted, decode
 from stages.node import LiveSet, Node, NodeSpec, log, stage_main
 
 IMAGE_SUFFIXES = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
@@ -39,7 +39,7 @@ def parse_source(spec: str) -> tuple[str, str]:
 
 def mcap_frames(path: str):
     """The Frame messages of a recording, in recorded order."""
-    from common.recording import MSGPACK, RecordingError, RecordingReader
+    from common.recording.mcap_file import MSGPACK, RecordingError, RecordingReader
     try:
         for rec in RecordingReader(path):
             if rec.encoding == MSGPACK and rec.schema == "moped/Frame":

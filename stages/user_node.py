@@ -15,11 +15,11 @@ prefix, run id, database hash, credentials, node id, ``inputs`` {name: key expre
 key}), joins the graph as a client and announces its liveliness token once it is subscribed, so that the
 launcher starts the source only when the node hears every frame. Iterating gives ``Event``s: ``"INPUT"``
 with ``input_id`` (the input's name in the dataflow file), ``value`` (a message of the graph decodes as its
-dataclass of common.messages, e.g. Detections; what another node of your own sent as plain data arrives as
+dataclass of common.wire.messages, e.g. Detections; what another node of your own sent as plain data arrives as
 that data) and ``topic``; then one ``"STOP"`` when the graph stops the node (SIGTERM, Ctrl-C), after the
 inputs that had arrived, which ends the iteration. A message that does not decode, or that is of another
 run or model database, is one line on stderr and the iteration goes on. ``send_output(output_id, value)``
-publishes a message of common.messages as it is and anything else msgpack can carry (dicts with string keys,
+publishes a message of common.wire.messages as it is and anything else msgpack can carry (dicts with string keys,
 lists, numbers, strings, bytes, None) as a ``UserData``; both carry the run id and database hash.
 
 Each input waits in the node's inbox up to its ``queue_size`` (the long input form ``{source: node/output,
@@ -37,7 +37,7 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from common.messages import MESSAGE_TYPES, MessageError, UserData
+from common.wire.messages import MESSAGE_TYPES, MessageError, UserData
 from stages import node as stage
 from stages.node import INBOX_MAX_BYTES, Inbox, NodeSpec, die_with_parent, log
 

@@ -1,5 +1,5 @@
 """The Foxglove live view: a WebSocket server (foxglove-sdk) that serves each frame's views as the graph
-makes them (common.foxglove: image, camera calibration, projected boxes, 3D scene, transforms, timing), for
+makes them (common.recording.foxglove: image, camera calibration, projected boxes, 3D scene, transforms, timing), for
 the Foxglove app to connect to (``ws://HOST:PORT``, protocol ``foxglove.sdk.v1``).
 
 As a graph node (``moped launch --foxglove``), it is a process of its own beside the sink: it subscribes to
@@ -20,8 +20,8 @@ import time
 import foxglove
 from foxglove.websocket import ServerListener
 
-from common.foxglove import CHANNELS, PROTOBUF, JSON, View, encode_view, message_views, schema_of
-from common.messages import Detections, Frame, MessageError, decode
+from common.recording.foxglove import CHANNELS, PROTOBUF, JSON, View, encode_view, message_views, schema_of
+from common.wire.messages import Detections, Frame, MessageError, decode
 from stages.node import Inbox, NodeSpec, log, stage_main
 
 DEFAULT_ADDRESS = "127.0.0.1:8765"
@@ -144,7 +144,7 @@ def show_result(server: FoxgloveServer, frame_id: int, name: str, image, result,
     if not server.watched():
         server.skipped += 1
         return
-    from common.foxglove import detection_views, frame_views
+    from common.recording.foxglove import detection_views, frame_views
     views = frame_views("raw", image.tobytes(), list(image.shape), camera, stamp_ns)
     views += detection_views(frame_id, name, result.objects, result.timings_ms, {}, stamp_ns, models, camera,
                              result.latency_ms)
@@ -157,7 +157,7 @@ class LiveViewer:
 
     def __init__(self, session, prefix: str, server: FoxgloveServer, models: dict | None, camera,
                  max_messages: int = 32):
-        from common.topics import Topics
+        from common.wire.topics import Topics
         topics = Topics(prefix)
         self.server, self.models, self.camera = server, models, camera
         self._stop = threading.Event()

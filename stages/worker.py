@@ -10,10 +10,10 @@ import time
 
 import numpy as np
 
-from common.clustering import Cluster
-from common.config import ConfigError, RansacConfig
-from common.messages import HypothesisData, Hypotheses, Work, stamp
-from common.pose import DeadlineExceeded, estimate_cluster_poses
+from common.detect.clustering import Cluster
+from common.detect.config import ConfigError, RansacConfig
+from common.wire.messages import HypothesisData, Hypotheses, Work, stamp
+from common.detect.pose import DeadlineExceeded, estimate_cluster_poses
 from stages.node import Node, NodeSpec, log, stage_main
 
 MAX_DEADLINE_S = 3600.0

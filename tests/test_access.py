@@ -8,8 +8,8 @@ import threading
 import pytest
 import zenoh
 
-from common.access import AccessError, login, read_credentials
-from common.messages import Detections, EndOfStream, Frame, decode, encode
+from common.wire.access import AccessError, login, read_credentials
+from common.wire.messages import Detections, EndOfStream, Frame, decode, encode
 from launcher.demo import ensure_demo
 from stages.node import graph_info, session_config
 from test_graph import ROOT, Launch, assert_same, in_process

@@ -7,13 +7,13 @@ import pytest
 
 from bench.accuracy import HELD_OUT_FROM, is_held_out, run_world, targets
 from bench.scenes import card_face
-from common.builders import scaled_views, tilted_views, view_features
-from common.config import DetectorConfig, ExtractionConfig, MatchingConfig, RansacConfig
-from common.features import Features, extract_features, to_gray
-from common.geometry import project_points
-from common.matching import MatchIndex, match_features
-from common.models import Model, ModelDatabase
-from common.pose import plane_ambiguity, refine_pose
+from common.models.builders import scaled_views, tilted_views, view_features
+from common.detect.config import DetectorConfig, ExtractionConfig, MatchingConfig, RansacConfig
+from common.detect.features import Features, extract_features, to_gray
+from common.detect.geometry import project_points
+from common.detect.matching import MatchIndex, match_features
+from common.models.database import Model, ModelDatabase
+from common.detect.pose import plane_ambiguity, refine_pose
 
 HELD_OUT_SEED = HELD_OUT_FROM  # the first held-out seed, fixed before it was ever run
 CARDS_80 = "planar cards, at least 80 px wide, tilt up to 60 deg"

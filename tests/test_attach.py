@@ -14,7 +14,7 @@ import threading
 import time
 
 
-from common.messages import MatchesMsg, decode
+from common.wire.messages import MatchesMsg, decode
 from test_graph import ROOT, assert_same, in_process, wait_for_tokens
 from test_reliability import external_graph, printed_results, send_frames
 

@@ -1,7 +1,7 @@
 """Bad input, for real: stage processes and zenoh sessions on loopback, no mocks.
 
 One graph run (``moped launch --source external`` on the demo's models plus one malformed model file): while
-it runs, a client session publishes to every topic of common/topics.py truncated msgpack, random bytes and a
+it runs, a client session publishes to every topic of common/wire/topics.py truncated msgpack, random bytes and a
 well-formed message of an unknown schema version, and among the demo's frames it sends frames that are no
 usable image (a corrupt JPEG, zero-byte files, raw pixels of the wrong shape, size, dtype or channels). The
 good frames' detections must equal the in-process pipeline's, each bad frame must be reported dropped with
@@ -29,11 +29,11 @@ import yaml
 import zenoh
 
 from bench.bench_soak import graph_processes
-from common.camera import Camera
-from common.messages import (ClusterData, DetectionData, Detections, EndOfStream, FeaturesMsg, Frame, FrameDropped,
+from common.detect.camera import Camera
+from common.wire.messages import (ClusterData, DetectionData, Detections, EndOfStream, FeaturesMsg, Frame, FrameDropped,
                              HypothesisData, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode, encode)
-from common.models import load_database, read_model, ModelError
-from common.topics import Topics
+from common.models.database import load_database, read_model, ModelError
+from common.wire.topics import Topics
 from launcher.cli import main
 from launcher.demo import ensure_demo
 from launcher.graph import DEFAULT_DATAFLOW
@@ -62,7 +62,7 @@ SAMPLES = {
 
 
 def graph_topics() -> dict[str, list[str]]:
-    """Every data topic of the shipped graph (all of common/topics.py but the liveliness tokens) -> the
+    """Every data topic of the shipped graph (all of common/wire/topics.py but the liveliness tokens) -> the
     processes that decode what arrives on it and so must log each undecodable message once."""
     flow = yaml.safe_load(DEFAULT_DATAFLOW.read_text())
     replicas = {n["id"]: n.get("replicas", 1) for n in flow["nodes"]}

@@ -12,7 +12,7 @@ from bench.metrics import score  # noqa: E402
 from bench.paper import BENCHMARKS, Sizes  # noqa: E402
 from bench.report import PLOTS  # noqa: E402
 from bench.scenes import Card, Nuisance, camera_for, render  # noqa: E402
-from common.pipeline import Detection  # noqa: E402
+from common.detect.pipeline import Detection  # noqa: E402
 from launcher.cli import build_parser  # noqa: E402
 
 CLEAN = Nuisance(light=0, blur=0, noise=0, jpeg=0, occluders=0)

@@ -3,13 +3,14 @@ import cv2
 import numpy as np
 import pytest
 
-from common.builders import BOX_FACE_NAMES, box_faces, build_box_model, build_cylinder_model, label_point
-from common.camera import Camera
-from common.geometry import project_points, rotation_angle_deg, rvec_to_matrix
-from common.models import ModelDatabase, read_model
-from common.pipeline import Detector
-from common.render import Box, Cylinder, Placement, look_at, render_objects
-from common.synthetic import CardPlacement, background, card_texture, render_scene
+from common.detect.geometry import BOX_FACE_NAMES, box_faces
+from common.models.builders import build_box_model, build_cylinder_model, label_point
+from common.detect.camera import Camera
+from common.detect.geometry import project_points, rotation_angle_deg, rvec_to_matrix
+from common.models.database import ModelDatabase, read_model
+from common.detect.pipeline import Detector
+from common.scenes.render import Box, Cylinder, Placement, look_at, render_objects
+from common.scenes.synthetic import CardPlacement, background, card_texture, render_scene
 from launcher.cli import main
 
 CAMERA = Camera(800.0, 800.0, 319.5, 239.5, width=640, height=480)

@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
-from common.camera import Camera, CameraError, load_camera, project_to_image, undistort_points
-from common.config import DetectorConfig
-from common.features import extract_features, read_image, to_gray
-from common.models import load_database
-from common.pipeline import Detector
+from common.detect.camera import Camera, CameraError, load_camera, project_to_image, undistort_points
+from common.detect.config import DetectorConfig
+from common.detect.features import extract_features, read_image, to_gray
+from common.models.database import load_database
+from common.detect.pipeline import Detector
 from launcher.cli import main
 from launcher.demo import ensure_demo
 from test_graph import Launch, assert_same, in_process

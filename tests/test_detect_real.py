@@ -8,12 +8,12 @@ import sys
 import numpy as np
 import pytest
 
-from common.camera import load_camera
-from common.config import DetectorConfig
-from common.features import read_image
-from common.geometry import quaternion_to_matrix, rotation_angle_deg, rvec_to_matrix
-from common.models import load_database
-from common.pipeline import Detector
+from common.detect.camera import load_camera
+from common.detect.config import DetectorConfig
+from common.detect.features import read_image
+from common.detect.geometry import quaternion_to_matrix, rotation_angle_deg, rvec_to_matrix
+from common.models.database import load_database
+from common.detect.pipeline import Detector
 from real_data import (ABSENT, AT_MOST, CAMERA, CLEARLY_VISIBLE, IMAGES, MODELS, PUBLISHED_0002,
                        needs_real_data, read_original_detections)
 

@@ -11,8 +11,8 @@ from pathlib import Path
 import yaml
 import zenoh
 
-from common.camera import load_camera
-from common.messages import decode
+from common.detect.camera import load_camera
+from common.wire.messages import decode
 from launcher.demo import ensure_demo
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
 from stages.node import session_config

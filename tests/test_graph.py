@@ -15,11 +15,11 @@ import numpy as np
 import yaml
 import zenoh
 
-from common.camera import load_camera
-from common.features import read_image
-from common.geometry import quaternion_to_matrix
-from common.models import load_database
-from common.pipeline import Detector
+from common.detect.camera import load_camera
+from common.detect.features import read_image
+from common.detect.geometry import quaternion_to_matrix
+from common.models.database import load_database
+from common.detect.pipeline import Detector
 from launcher.demo import ensure_demo
 from launcher.graph import free_endpoint
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
@@ -99,7 +99,7 @@ def wait_for_tokens(session, names, timeout=60):
 
 def in_process(models, camera, images, seed=0):
     db, _ = load_database(models)
-    detector = Detector(db, camera, __import__("common.config", fromlist=["DetectorConfig"]).DetectorConfig(seed=seed))
+    detector = Detector(db, camera, __import__("common.detect.config", fromlist=["DetectorConfig"]).DetectorConfig(seed=seed))
     return [detector.detect(read_image(str(p))).objects for p in images]
 
 
@@ -141,7 +141,7 @@ def test_real_frames_through_the_graph_equal_in_process_with_an_attached_worker_
     session = zenoh.open(session_config("client", connect=[endpoint]))
     try:
         session.declare_subscriber("moped/hypotheses/**", lambda s: seen_workers.add(
-            __import__("common.messages", fromlist=["decode"]).decode(s.payload.to_bytes()).worker))
+            __import__("common.wire.messages", fromlist=["decode"]).decode(s.payload.to_bytes()).worker))
         worker = subprocess.Popen([sys.executable, "-m", "launcher.cli", "worker", "--connect", endpoint,
                                    "--id", "attached"], cwd=ROOT, stderr=subprocess.DEVNULL)
         wait_for_tokens(session, ["clustering", "merging", "filtering", "worker/coarse/attached"])

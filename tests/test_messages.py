@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from common.messages import (MESSAGE_TYPES, ClusterData, Detections, DetectionData, EndOfStream, FeaturesMsg,
+from common.wire.messages import (MESSAGE_TYPES, ClusterData, Detections, DetectionData, EndOfStream, FeaturesMsg,
                              Frame, HypothesisData, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode,
                              encode)
 

@@ -5,10 +5,10 @@ import sys
 import numpy as np
 import pytest
 
-from common.models import (Model, ModelDatabase, ModelError, load_database, read_model, read_xml_model,
+from common.models.database import (Model, ModelDatabase, ModelError, load_database, read_model, read_xml_model,
                            write_native_model, write_xml_model)
-from common.synthetic import card_texture
-from common.builders import build_planar_model
+from common.scenes.synthetic import card_texture
+from common.models.builders import build_planar_model
 from real_data import MODELS, needs_real_data
 
 README_COUNTS = {"coke_can": 1231, "juicebox_front": 269, "dasani": 1303, "teakettle": 2724, "frozen_rice": 2615,

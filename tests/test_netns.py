@@ -20,8 +20,8 @@ import pytest
 import yaml
 import zenoh
 
-from common.camera import load_camera
-from common.messages import Hypotheses, MatchesMsg, MessageError, decode
+from common.detect.camera import load_camera
+from common.wire.messages import Hypotheses, MatchesMsg, MessageError, decode
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
 from stages.node import graph_info, session_config
 from test_graph import ROOT, Launch, assert_same, in_process

@@ -9,12 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-from common.config import MatchingConfig
-from common.features import Features, extract_features, read_image, to_gray
-from common.matching import (MatchIndex, exact_nearest_per_model, exact_two_nearest, global_top_k, integer_rows,
+from common.detect.config import MatchingConfig
+from common.detect.features import Features, extract_features, read_image, to_gray
+from common.detect.matching import (MatchIndex, exact_nearest_per_model, exact_two_nearest, global_top_k, integer_rows,
                              match_features)
-from common.models import Model, ModelDatabase, load_database
-from common.opencl_matching import choose_device, list_devices
+from common.models.database import Model, ModelDatabase, load_database
+from common.detect.opencl_matching import choose_device, list_devices
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
 
 DEVICES = list_devices()

@@ -20,9 +20,9 @@ import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
-from common.messages import Detections, decode
-from common.pipeline import Detection
-from common.recording import MSGPACK, RecordingReader, message_schema, trace_info
+from common.wire.messages import Detections, decode
+from common.detect.pipeline import Detection
+from common.recording.mcap_file import MSGPACK, RecordingReader, message_schema, trace_info
 from launcher.cli import main
 from launcher.demo import ensure_demo
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data

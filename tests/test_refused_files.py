@@ -13,7 +13,7 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from common.recording import MSGPACK, RAW, RecordingError, RecordingReader
+from common.recording.mcap_file import MSGPACK, RAW, RecordingError, RecordingReader
 from launcher.demo import ensure_demo
 from launcher.graph import DEFAULT_DATAFLOW
 from measured import run_measured

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import pytest
 
-from common.camera import Camera, CameraError, load_camera, undistort_points
+from common.detect.camera import Camera, CameraError, load_camera, undistort_points
 from launcher.demo import ensure_demo
 from measured import run_measured
 

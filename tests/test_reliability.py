@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from common.messages import (ClusterData, DetectionData, Detections, EndOfStream, Frame, MatchesMsg, Work, encode)
+from common.wire.messages import (ClusterData, DetectionData, Detections, EndOfStream, Frame, MatchesMsg, Work, encode)
 from launcher.demo import ensure_demo
 from launcher.graph import free_endpoint
 from stages.node import Inbox, graph_info, session_config

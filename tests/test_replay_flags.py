@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.recording import REPLAYABLE, Recorder, RecordingReader
+from common.recording.mcap_file import REPLAYABLE, Recorder, RecordingReader
 from launcher.cli import build_parser
 from launcher.graph import free_endpoint
 from stages.node import session_config

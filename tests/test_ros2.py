@@ -17,10 +17,10 @@ import zenoh
 from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
 
-from common.geometry import quaternion_to_matrix
-from common.messages import Detections, Frame, decode
-from common.models import load_database
-from common.recording import RecordingReader
+from common.detect.geometry import quaternion_to_matrix
+from common.wire.messages import Detections, Frame, decode
+from common.models.database import load_database
+from common.recording.mcap_file import RecordingReader
 from launcher.demo import ensure_demo
 from launcher.graph import free_endpoint
 from stages.node import session_config

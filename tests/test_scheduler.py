@@ -4,7 +4,7 @@ import itertools
 import numpy as np
 import pytest
 
-from common.scheduler import assign_clusters, makespan
+from common.detect.scheduler import assign_clusters, makespan
 
 
 def optimum(sizes, m):

@@ -3,11 +3,11 @@ its own cache file, and the graph is the same whatever the number of build threa
 import numpy as np
 import pytest
 
-import common.matching as matching
-from common.config import ConfigError, DetectorConfig, MatchingConfig
-from common.features import Features
-from common.matching import MatchIndex, match_features
-from common.models import Model, ModelDatabase
+import common.detect.matching as matching
+from common.detect.config import ConfigError, DetectorConfig, MatchingConfig
+from common.detect.features import Features
+from common.detect.matching import MatchIndex, match_features
+from common.models.database import Model, ModelDatabase
 
 
 def tiny_database(seed: int = 0, models: int = 3, rows: int = 300) -> ModelDatabase:

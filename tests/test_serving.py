@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import zenoh
 
-from common.camera import parse_intrinsics
-from common.config import DetectorConfig, parse_set_options
-from common.features import extract_features, read_image
-from common.matching import MatchIndex, match_features
-from common.models import Model, ModelDatabase, database_hash, load_database, snapshot_database
-from common.topics import Topics
+from common.detect.camera import parse_intrinsics
+from common.detect.config import DetectorConfig, parse_set_options
+from common.detect.features import extract_features, read_image
+from common.detect.matching import MatchIndex, match_features
+from common.models.database import Model, ModelDatabase, database_hash, load_database, snapshot_database
+from common.wire.topics import Topics
 from launcher.dataflow import load_dataflow
 from launcher.demo import ensure_demo
 from launcher.graph import DEFAULT_DATAFLOW

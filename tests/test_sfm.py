@@ -10,15 +10,16 @@ import cv2
 import numpy as np
 import pytest
 
-from common.builders import BOX_FACE_NAMES, build_box_model, build_cylinder_model
-from common.camera import Camera
-from common.geometry import rvec_to_matrix
-from common.models import ModelDatabase
-from common.pipeline import Detector
-from common.render import Box, Cylinder, Placement, orbit_poses, render_objects, table_texture, tabletop_photo
-from common.features import Features
-from common.sfm import SfmError, background_planes, build_sfm_model, exif_focal_px, masked
-from common.synthetic import background, card_texture
+from common.detect.geometry import BOX_FACE_NAMES
+from common.models.builders import build_box_model, build_cylinder_model
+from common.detect.camera import Camera
+from common.detect.geometry import rvec_to_matrix
+from common.models.database import ModelDatabase
+from common.detect.pipeline import Detector
+from common.scenes.render import Box, Cylinder, Placement, orbit_poses, render_objects, table_texture, tabletop_photo
+from common.detect.features import Features
+from common.models.sfm import SfmError, background_planes, build_sfm_model, exif_focal_px, masked
+from common.scenes.synthetic import background, card_texture
 from launcher.cli import main
 from test_builders import pose_errors, scene_poses
 

@@ -2,19 +2,19 @@
 import numpy as np
 import pytest
 
-from common.builders import build_planar_model
-from common.camera import Camera, parse_intrinsics, undistort_points, load_camera, CameraError
-from common.clustering import mean_shift, cluster_matches
-from common.config import DetectorConfig, ConfigError, MatchingConfig
-from common.features import Features, extract_features
-from common.geometry import (matrix_to_quaternion, quaternion_to_matrix, rotation_angle_deg, rvec_to_matrix,
+from common.models.builders import build_planar_model
+from common.detect.camera import Camera, parse_intrinsics, undistort_points, load_camera, CameraError
+from common.detect.clustering import mean_shift, cluster_matches
+from common.detect.config import DetectorConfig, ConfigError, MatchingConfig
+from common.detect.features import Features, extract_features
+from common.detect.geometry import (matrix_to_quaternion, quaternion_to_matrix, rotation_angle_deg, rvec_to_matrix,
                              project_points)
-from common.matching import MatchIndex, Matches, match_features
-from common.merging import assign_matches, drop_shared, filter_poses
-from common.models import Model, ModelDatabase
-from common.pipeline import Detector
-from common.pose import Hypothesis
-from common.synthetic import CardPlacement, card_texture, render_scene
+from common.detect.matching import MatchIndex, Matches, match_features
+from common.detect.merging import assign_matches, drop_shared, filter_poses
+from common.models.database import Model, ModelDatabase
+from common.detect.pipeline import Detector
+from common.detect.pose import Hypothesis
+from common.scenes.synthetic import CardPlacement, card_texture, render_scene
 
 CAMERA = Camera(800.0, 800.0, 320.0, 240.0, width=640, height=480)
 
@@ -284,7 +284,7 @@ def test_thread_count_does_not_change_the_poses(cards):
 def test_the_search_index_is_cached_by_content_and_a_cached_or_rebuilt_one_matches_identically(cards, tmp_path,
                                                                                                monkeypatch):
     import faiss
-    import common.matching as matching
+    import common.detect.matching as matching
     textures, db = cards
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     image = render_scene(CAMERA.K, (640, 480), [CardPlacement(textures[1], 0.2, np.array([0.2, -0.1, 0.1]),

@@ -17,7 +17,7 @@ import pytest
 import yaml
 import zenoh
 
-from common.messages import UserData, decode
+from common.wire.messages import UserData, decode
 from launcher.dataflow import DataflowError, load_dataflow, parse_dataflow
 from launcher.demo import ensure_demo
 from launcher.graph import DEFAULT_DATAFLOW, free_endpoint, user_node_command

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from common.messages import Detections
+from common.wire.messages import Detections
 from stages.user_node import Node
 
 

@@ -1,10 +1,11 @@
-"""Recordings of the dataflow: every zenoh message of the graph in an mcap file, read back and replayed.
+"""Recordings of the dataflow: every zenoh message of the graph in an mcap file, and read back (live
+recording and replay over zenoh are launcher.recording's).
 
 Layout of a recording: one channel per topic (and message type) carrying the message's own msgpack bytes
 (message encoding ``msgpack``, a schema ``moped/<Type>`` per type with a JSON-schema description), log time
 = when the recorder received it, publish time = the sending stage's output stamp (``Plan.sent_at`` for
 plans; the log time where a message has no stamps). A payload that is no valid message is still recorded,
-schemaless (``application/octet-stream``). Beside them, Foxglove views (common.foxglove): ``/moped/image``,
+schemaless (``application/octet-stream``). Beside them, Foxglove views (common.recording.foxglove): ``/moped/image``,
 ``/moped/camera_calibration``, ``/moped/annotations``, ``/moped/scene``, ``/tf`` (foxglove-sdk's messages,
 protobuf, with the schemas the SDK publishes) and ``/moped/timing`` (JSON), stamped and logged at the frame's
 capture time. Older recordings' JSON views read as they are (``TraceInfo.views``). Chunks are
@@ -16,25 +17,21 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import queue
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import zenoh
 from mcap.exceptions import EndOfFile
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
-from . import foxglove
-from .camera import Camera
-from .messages import (_DTYPES, _NESTED, MESSAGE_TYPES, GraphInfo, Hypotheses, MessageError, Plan,
-                       decode, restamp)
-from .topics import Topics
+from common.recording import foxglove
+from common.detect.camera import Camera
+from common.wire.messages import (_DTYPES, _NESTED, MESSAGE_TYPES, Hypotheses, MessageError, Plan,
+                       decode)
 
 MSGPACK, RAW, JSON = "msgpack", "application/octet-stream", "json"
 REPLAYABLE = (MSGPACK, RAW)
@@ -75,7 +72,7 @@ def _fields_schema(cls: type) -> dict:
 
 
 def message_schema(cls: type) -> dict:
-    """JSON-schema description of a message type's msgpack map (see common.messages)."""
+    """JSON-schema description of a message type's msgpack map (see common.wire.messages)."""
     out = _fields_schema(cls)
     out["title"] = f"moped/{cls.__name__}"
     out["description"] = (cls.__doc__ or cls.__name__).strip().splitlines()[0]
@@ -196,69 +193,6 @@ class Recorder:
             self._file.close()
 
 
-class LiveRecording:
-    """Records what a zenoh session receives on ``keys`` until ``close``: samples queue up in zenoh's callback
-    (a full queue blocks it, so the graph waits rather than a message being lost) and one thread writes."""
-
-    def __init__(self, session: zenoh.Session, keys: list[str], recorder: Recorder, queue_size: int = 4096):
-        self.recorder = recorder
-        self.received = 0
-        self.error: str | None = None
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
-        self._last = time.monotonic()
-        self._thread = threading.Thread(target=self._write_loop, name="recorder", daemon=True)
-        self._thread.start()
-        self._subs = [session.declare_subscriber(k, self._on_sample) for k in keys]
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-        self._last = time.monotonic()
-        self.received += 1
-
-    def _write_loop(self) -> None:
-        while True:
-            try:
-                item = self._queue.get(timeout=self.recorder.flush_s)
-            except queue.Empty:
-                item = ()
-            if item is None:
-                return
-            if self.error is not None:
-                continue  # keep draining, so that zenoh's callback never blocks for good
-            try:
-                if item:
-                    self.recorder.add(*item)
-                self.recorder.flush_if_due()
-            except OSError as exc:
-                self._fail(exc.strerror or str(exc))
-            except Exception as exc:  # whatever goes wrong, the graph must not wait on a dead writer
-                self._fail(f"{type(exc).__name__}: {exc}")
-
-    def _fail(self, fault: str) -> None:
-        """Stop writing (the file as it is); ``error`` says why, and how many messages the file keeps."""
-        self.recorder.discard()
-        self.error = (f"recording {self.recorder.path}: {fault}; the file keeps the first {self.recorder.saved} "
-                      f"messages")
-
-    def close(self, settle_s: float = 0.0) -> None:
-        """Stop once nothing has arrived for ``settle_s`` (at most 10 x that), write what is queued, finish the
-        file. RecordingError if writing failed."""
-        deadline = time.monotonic() + 10 * settle_s
-        while time.monotonic() - self._last < settle_s and time.monotonic() < deadline:
-            time.sleep(0.02)
-        for sub in self._subs:
-            sub.undeclare()
-        self._queue.put(None)
-        self._thread.join()
-        if self.error is None:
-            try:
-                self.recorder.close()
-            except OSError as exc:
-                self._fail(exc.strerror or str(exc))
-        if self.error is not None:
-            raise RecordingError(self.error)
-
-
 @dataclass
 class Recorded:
     topic: str
@@ -343,131 +277,6 @@ class RecordingReader:
                                        r.log_time, r.publish_time, r.data)
 
 
-def topic_filter(patterns: list[str], flag: str = "--topics"):
-    """A predicate over topics: matches one of the zenoh key expressions ``patterns`` (all when empty); a
-    pattern that is no key expression is a RecordingError naming ``flag``."""
-    keys = []
-    for p in patterns:
-        try:
-            keys.append(zenoh.KeyExpr(p))
-        except zenoh.ZError:
-            raise RecordingError(f"{flag} '{p}': not a zenoh key expression") from None
-    return lambda topic: not keys or any(k.intersects(zenoh.KeyExpr(topic)) for k in keys)
-
-
-def _frame_id(rec: Recorded) -> int | None:
-    if rec.encoding != MSGPACK:
-        return None
-    try:
-        return decode(rec.data, rec.topic).frame_id
-    except MessageError:
-        return None
-
-
-class _Completions:
-    """Frames the graph has finished (detections or dropped): what paces a --fast replay and ends a replay."""
-
-    def __init__(self, session: zenoh.Session, prefix: str):
-        self.done: set[int] = set()
-        self.cond = threading.Condition()
-        topics = Topics(prefix)
-        self._subs = [session.declare_subscriber(k, self._on_sample) for k in (topics.detections, topics.dropped)]
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            frame_id = decode(sample.payload.to_bytes(), str(sample.key_expr)).frame_id
-        except MessageError:
-            return
-        with self.cond:
-            self.done.add(frame_id)
-            self.cond.notify_all()
-
-    def wait(self, sent: set[int], window: int, stall_s: float, running, strict: bool = True) -> None:
-        """Until fewer than ``window`` of ``sent`` are unfinished; after ``stall_s`` without progress,
-        RecordingError (``strict``) or return."""
-        with self.cond:
-            last, progress = len(self.done), time.monotonic()
-            while len(sent - self.done) >= max(window, 1) and running():
-                self.cond.wait(0.2)
-                if len(self.done) != last:
-                    last, progress = len(self.done), time.monotonic()
-                elif time.monotonic() - progress > stall_s:
-                    if not strict:
-                        return
-                    raise RecordingError(f"replay: no frame finished in {stall_s:.0f} s (is a graph that runs "
-                                         f"downstream of the replayed topics connected?)")
-
-    def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-
-
-def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: float = 1.0, fast: bool = False,
-           loop: bool = False, start_s: float = 0.0, prefix: str = "moped/", window: int = 4,
-           stall_s: float = 60.0, match_s: float = 10.0, linger_s: float = 5.0, running=lambda: True,
-           graph: GraphInfo | None = None, exclude: list[str] = ()) -> int:
-    """Publish a recording's dataflow messages (not its Foxglove views) on their topics (those matching
-    ``patterns``, all when empty, less those matching ``exclude``), from ``start_s`` seconds in (after the
-    recording's first message): at their recorded pace divided by ``rate``, or with ``fast`` as soon as fewer
-    than ``window`` frames are unfinished in the graph. Publishers block rather than drop; a topic's first
-    message waits up to ``match_s`` for a subscriber. Returns the messages published.
-
-    At the end it waits for the graph to finish the frames it sent (``--fast``: RecordingError after
-    ``stall_s`` without progress; otherwise up to ``linger_s`` without progress), and lingers a moment:
-    a zenoh session closed right after a put can lose that put on its way to some subscribers.
-    Into a running ``graph``, every message is re-stamped with its run id and database (else the graph's
-    stages drop them as another run's), and frames go to its ``input/frames``."""
-    wanted = topic_filter(list(patterns))
-    unwanted = topic_filter(list(exclude), "--exclude-topics") if exclude else (lambda topic: False)
-    completions, ingress = _Completions(session, prefix), Topics(prefix).ingress
-    publishers: dict[str, zenoh.Publisher] = {}
-    published, start_ns = 0, int(start_s * 1e9)
-    try:
-        while True:
-            first_ns = t0_ns = None
-            sent: set[int] = set()
-            wall0 = time.monotonic()
-            for rec in RecordingReader(path):
-                if not running():
-                    return published
-                first_ns = rec.log_ns if first_ns is None else first_ns
-                if rec.encoding not in REPLAYABLE or not wanted(rec.topic) or unwanted(rec.topic) \
-                        or rec.log_ns - first_ns < start_ns:
-                    continue
-                frame_id = _frame_id(rec)
-                if frame_id is not None and frame_id >= 0 and frame_id not in sent:
-                    if fast:
-                        completions.wait(sent, window, stall_s, running)
-                    sent.add(frame_id)
-                if not fast:
-                    t0_ns = rec.log_ns if t0_ns is None else t0_ns
-                    delay = wall0 + (rec.log_ns - t0_ns) / 1e9 / rate - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                # into a running graph, frames enter by its source (which picks the processes for them)
-                topic = ingress if graph is not None and rec.schema == "moped/Frame" else rec.topic
-                if topic not in publishers:
-                    publishers[topic] = session.declare_publisher(
-                        topic, congestion_control=zenoh.CongestionControl.BLOCK,
-                        reliability=zenoh.Reliability.RELIABLE)
-                    deadline = time.monotonic() + match_s
-                    while not publishers[topic].matching_status.matching and time.monotonic() < deadline:
-                        time.sleep(0.02)
-                publishers[topic].put(rec.data if graph is None or rec.encoding != MSGPACK
-                                      else restamp(rec.data, graph.run_id, graph.database_hash))
-                published += 1
-            completions.wait(sent, 1, stall_s if fast else linger_s, running, strict=fast)
-            with completions.cond:
-                completions.done.clear()
-            if not loop or not running():
-                return published
-    finally:
-        time.sleep(0.2)
-        completions.close()
-        for pub in publishers.values():
-            pub.undeclare()
-
-
 @dataclass
 class TraceInfo:
     """What ``moped trace info`` reports on a recording."""
@@ -481,7 +290,7 @@ class TraceInfo:
     compression: set
     truncated: bool
     metadata: dict
-    views: str = "none"  # the Foxglove views' kind (common.foxglove.views_kind)
+    views: str = "none"  # the Foxglove views' kind (common.recording.foxglove.views_kind)
 
 
 def trace_info(path: str) -> TraceInfo:

@@ -9,7 +9,7 @@ stages' timings with the processes that ran them (``/moped/timing``, JSON: the p
 its log time, so that a player shows a frame's image, boxes and poses together.
 
 The messages and their schemas are the SDK's: ``encode_view`` gives a view's bytes (protobuf) with the
-schema the SDK publishes for it (a protobuf FileDescriptorSet), for an mcap file (common.recording) or a
+schema the SDK publishes for it (a protobuf FileDescriptorSet), for an mcap file (common.recording.mcap_file) or a
 WebSocket server (stages.viewer). Recordings of older builds carry JSON views (Foxglove's JSON schemas,
 ``foxglove.*`` with encoding ``json``); they stay readable as they are (``views_kind`` tells them apart).
 """
@@ -26,10 +26,10 @@ from foxglove.messages import (CameraCalibration, Color, CompressedImage, CubePr
                                SceneEntityDeletionType, SceneUpdate, TextAnnotation, TextPrimitive, Timestamp,
                                Vector3)
 
-from .camera import Camera
-from .geometry import matrix_to_quaternion, rvec_to_matrix
-from .models import Model
-from .overlay import _EDGES, _colour
+from common.detect.camera import Camera
+from common.detect.geometry import matrix_to_quaternion, rvec_to_matrix
+from common.models.database import Model
+from common.scenes.overlay import _EDGES, _colour
 
 CAMERA_FRAME = "camera"
 JPEG_QUALITY = 85
@@ -128,7 +128,7 @@ def camera_calibration(camera: Camera, width: int, height: int, stamp_ns: int) -
 def projected_boxes(objects: list, models: dict[str, Model], camera: Camera) -> list[np.ndarray]:
     """Each object's 8 bounding-box corners projected into the image as it comes (distortion included), (8, 2),
     as ``moped detect --overlay`` draws them."""
-    from . import camera as cameras
+    from common.detect import camera as cameras
     out = []
     for obj in objects:
         corners = models[obj.model].bbox_corners().astype(np.float64)
@@ -200,7 +200,7 @@ def image_size(encoding: str, data: bytes, shape: list) -> tuple[int, int]:
     """(width, height) of a Frame's pixels, from the header (JPEG/PNG) or the shape (raw)."""
     if encoding == "raw":
         return int(shape[1]), int(shape[0])
-    from .features import header_size
+    from common.detect.features import header_size
     return header_size(data, "frame")
 
 
@@ -241,7 +241,7 @@ def source_ns(message, default_ns: int) -> int:
 def message_views(message, models: dict[str, Model] | None, camera: Camera | None,
                   default_ns: int) -> tuple[int, list[View]]:
     """The views of a graph message (a Frame or Detections; none for anything else) and their stamp."""
-    from .messages import Detections, Frame
+    from common.wire.messages import Detections, Frame
     stamp = source_ns(message, default_ns)
     if isinstance(message, Frame):
         try:

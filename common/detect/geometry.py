@@ -59,3 +59,19 @@ def reprojection_errors_sq(K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
     err = np.sum((proj - uv) ** 2, axis=1)
     err[z <= 0] = np.inf
     return err
+
+
+BOX_FACE_NAMES = ("FRONT", "BACK", "LEFT", "RIGHT", "TOP", "BOTTOM")
+
+
+def box_faces(size: tuple) -> dict[str, tuple]:
+    """The box net: each face's (centre, right, down, (width, height) metres) in the box frame.
+
+    Origin at the box centre, x along W, y along H (down), z along D; FRONT is the z = -D/2 face. A face
+    image is seen from outside: its columns run along ``right`` and its rows along ``down``.
+    """
+    w, h, d = (float(v) for v in size)
+    x, y, z = np.eye(3)
+    return {"FRONT": (-z * d / 2, x, y, (w, h)), "BACK": (z * d / 2, -x, y, (w, h)),
+            "LEFT": (-x * w / 2, -z, y, (d, h)), "RIGHT": (x * w / 2, z, y, (d, h)),
+            "TOP": (-y * h / 2, x, -z, (w, d)), "BOTTOM": (y * h / 2, x, z, (w, d))}

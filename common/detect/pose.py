@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .clustering import Cluster
-from .config import RansacConfig
-from .geometry import point_keys, reprojection_errors_sq, rotation_angle_deg, rvec_to_matrix
+from common.detect.clustering import Cluster
+from common.detect.config import RansacConfig
+from common.detect.geometry import point_keys, reprojection_errors_sq, rotation_angle_deg, rvec_to_matrix
 
 
 @dataclass

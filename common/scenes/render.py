@@ -3,7 +3,7 @@
 Test inputs for the model builders and their documentation's walkthrough: a ``Box`` is drawn as one
 homography warp per visible face (back faces culled; a convex box's visible faces never overlap), a
 ``Cylinder`` by inverse mapping, casting each pixel's ray onto the side and the caps. Objects are drawn far
-to near (painter's order) over a backdrop. Both use the builders' model frames (``common.builders``), so
+to near (painter's order) over a backdrop. Both use the builders' model frames (``common.models.builders``), so
 a model built from the same textures is in the frame the poses are given in.
 """
 from __future__ import annotations
@@ -13,8 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .builders import box_faces
-from .geometry import rvec_to_matrix
+from common.detect.geometry import box_faces, rvec_to_matrix
 
 
 @dataclass
@@ -176,7 +175,7 @@ def table_texture(seed: int, size_px: int, side: float, markers: tuple = (), mar
                   dictionary: int = cv2.aruco.DICT_4X4_50) -> np.ndarray:
     """A square feature-rich table top of ``side`` metres, with ArUco markers (id, (x, z) centre metres
     from the table centre, upright as seen from -z) printed on white borders."""
-    from .synthetic import card_texture
+    from common.scenes.synthetic import card_texture
     img = card_texture(seed, size_px, size_px)
     px = size_px / side
     aruco = cv2.aruco.getPredefinedDictionary(dictionary)
@@ -196,7 +195,7 @@ def tabletop_photo(K: np.ndarray, size: tuple[int, int], placement: Placement, t
     """A photo of one object standing on a square table top (texture ``table``, ``side`` metres, centred
     under the model origin in the plane y = ``floor_y`` of the model frame, seen from above like a
     box's TOP: columns along +x, rows along -z)."""
-    from .synthetic import CardPlacement, background, render_scene
+    from common.scenes.synthetic import CardPlacement, background, render_scene
     R, t = rvec_to_matrix(placement.rvec), np.asarray(placement.tvec, np.float64)
     table_in_model = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
     card = CardPlacement(table, side, cv2.Rodrigues(R @ table_in_model)[0].reshape(3),

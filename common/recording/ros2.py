@@ -1,5 +1,5 @@
 """The graph's results as ROS 2 messages: what ``moped export ros2`` writes into a rosbag2 and what
-``moped launch --ros2`` publishes the way rmw_zenoh does (common.rmw_zenoh, stages.ros2).
+``moped launch --ros2`` publishes the way rmw_zenoh does (common.wire.rmw_zenoh, stages.ros2).
 
 Four topics, every message stamped with its frame's capture time (the source's stamp), all in the camera's
 optical frame ``camera`` (x right, y down, z forward: the pose convention of the whole project):
@@ -28,8 +28,8 @@ import functools
 import cv2
 import numpy as np
 
-from .camera import Camera
-from .geometry import matrix_to_quaternion, rvec_to_matrix
+from common.detect.camera import Camera
+from common.detect.geometry import matrix_to_quaternion, rvec_to_matrix
 
 CAMERA_FRAME = "camera"
 IMAGE_TOPIC, CAMERA_INFO_TOPIC = "/moped/image/compressed", "/moped/camera_info"

@@ -34,10 +34,10 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .camera import Camera
-from .config import ExtractionConfig
-from .features import Features, extract_features, read_image, to_gray
-from .models import Model
+from common.detect.camera import Camera
+from common.detect.config import ExtractionConfig
+from common.detect.features import Features, extract_features, read_image, to_gray
+from common.models.database import Model
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 

@@ -12,15 +12,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .camera import Camera
-from .clustering import cluster_matches
-from .config import DetectorConfig
-from .features import extract_features, to_gray
-from .geometry import matrix_to_quaternion, reprojection_errors_sq, rvec_to_matrix
-from .matching import MatchIndex, Matches, match_features
-from .merging import filter_poses, merge_clusters
-from .models import ModelDatabase
-from .pose import Hypothesis, estimate_poses
+from common.detect.camera import Camera
+from common.detect.clustering import cluster_matches
+from common.detect.config import DetectorConfig
+from common.detect.features import extract_features, to_gray
+from common.detect.geometry import matrix_to_quaternion, reprojection_errors_sq, rvec_to_matrix
+from common.detect.matching import MatchIndex, Matches, match_features
+from common.detect.merging import filter_poses, merge_clusters
+from common.models.database import ModelDatabase
+from common.detect.pose import Hypothesis, estimate_poses
 
 STEPS = ("extract", "match", "cluster", "coarse", "merge", "fine", "filter")
 

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ClusteringConfig
-from .matching import Matches
+from common.detect.config import ClusteringConfig
+from common.detect.matching import Matches
 
 
 @dataclass

@@ -12,7 +12,7 @@ Six modes, four as compared in the paper (section V-B, Fig. 5, Table II):
 - ``exact``: the ``moped`` rule computed exactly: the exact k nearest rows of the whole database (the k best
   of every model's exact k nearest, by distance then row), then the same per-model ratio test
   (``moped_ratio_test``).
-- ``opencl``: ``exact`` on an OpenCL device (``common/opencl_matching.py``): the same neighbours bit for bit,
+- ``opencl``: ``exact`` on an OpenCL device (``common/detect/opencl_matching.py``): the same neighbours bit for bit,
   so the same matches; ``exact`` itself when no OpenCL device is found.
 
 The index behind ``moped`` and ``simple`` is an HNSW graph (faiss) by default, or the paper's randomised
@@ -33,9 +33,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .config import MatchingConfig
-from .features import Features
-from .models import ModelDatabase, cache_dir, normalized_descriptors
+from common.detect.config import MatchingConfig
+from common.detect.features import Features
+from common.models.database import ModelDatabase, cache_dir, normalized_descriptors
 
 _FLANN_KDTREE = 1
 _TREE_SEED = 20100503  # any constant: trees depend on the database alone
@@ -84,7 +84,7 @@ class MatchIndex:
             self._rows, self._inv_rows = integer_rows(_database_rows(db))
             self._opencl = None
             if config.mode == "opencl":
-                from .opencl_matching import opencl_matcher
+                from common.detect.opencl_matching import opencl_matcher
                 self._opencl = opencl_matcher(db, config, self._rows, self._inv_rows)
 
     def _build(self, descriptors: np.ndarray):

@@ -12,11 +12,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .clustering import Cluster
-from .config import MergeConfig
-from .geometry import point_keys, project_points, reprojection_errors_sq
-from .matching import Matches
-from .pose import Hypothesis
+from common.detect.clustering import Cluster
+from common.detect.config import MergeConfig
+from common.detect.geometry import point_keys, project_points, reprojection_errors_sq
+from common.detect.matching import Matches
+from common.detect.pose import Hypothesis
 
 
 def assign_matches(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,

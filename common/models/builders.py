@@ -12,10 +12,11 @@ from itertools import chain
 import cv2
 import numpy as np
 
-from .config import ExtractionConfig
-from .features import Features, extract_features, to_gray
-from .geometry import rvec_to_matrix
-from .models import Model
+from common.detect.config import ExtractionConfig
+from common.detect.features import Features, extract_features, to_gray
+from common.detect.geometry import BOX_FACE_NAMES, box_faces, rvec_to_matrix
+from common.models.database import Model
+from common.scenes.render import Cylinder, Placement, look_at, ray_cylinder, render_objects  # render draws in this module's frames
 
 # Simulated tilts t = 1 / cos(theta): 45 and 60 degrees; longitudes every 72 / t degrees (ASIFT's sampling).
 VIEW_TILTS = (2 ** 0.5, 2.0)
@@ -121,22 +122,6 @@ def build_planar_model(image: np.ndarray, width: float, name: str,
     return Model(name, xyz, features.descriptors, np.stack([-half, half]))
 
 
-BOX_FACE_NAMES = ("FRONT", "BACK", "LEFT", "RIGHT", "TOP", "BOTTOM")
-
-
-def box_faces(size: tuple) -> dict[str, tuple]:
-    """The box net: each face's (centre, right, down, (width, height) metres) in the box frame.
-
-    Origin at the box centre, x along W, y along H (down), z along D; FRONT is the z = -D/2 face. A face
-    image is seen from outside: its columns run along ``right`` and its rows along ``down``.
-    """
-    w, h, d = (float(v) for v in size)
-    x, y, z = np.eye(3)
-    return {"FRONT": (-z * d / 2, x, y, (w, h)), "BACK": (z * d / 2, -x, y, (w, h)),
-            "LEFT": (-x * w / 2, -z, y, (d, h)), "RIGHT": (x * w / 2, z, y, (d, h)),
-            "TOP": (-y * h / 2, x, -z, (w, d)), "BOTTOM": (y * h / 2, x, z, (w, d))}
-
-
 def face_points(xy: np.ndarray, shape: tuple, centre: np.ndarray, right: np.ndarray, down: np.ndarray,
                 extent: tuple) -> np.ndarray:
     """3D points (N, 3) of face-image pixels ``xy`` (OpenCV: pixel centres at integers); the image spans the face."""
@@ -192,7 +177,6 @@ def label_views(label: np.ndarray, radius: float, height: float, views: int):
 
     Yields (image, K, rvec, tvec, angle) per view; view k looks at angle -pi + 2 pi (k + 0.5) / views.
     """
-    from .render import Cylinder, Placement, look_at, render_objects  # render draws in this module's frames
     hl, wl = label.shape[:2]
     f = 1000.0
     dist = f * 2 * np.pi * radius / wl  # so one label pixel is about one image pixel at the front
@@ -218,7 +202,6 @@ def build_cylinder_model(label: np.ndarray, radius: float, height: float, name: 
     """
     if radius <= 0 or height <= 0:
         raise ValueError(f"cylinder model {name}: radius and height must be positive, got {radius}, {height}")
-    from .render import ray_cylinder
     points, descriptors = [], []
     for image, K, rvec, tvec, angle in label_views(label, radius, height, views):
         features = view_features(to_gray(image), config, tilts)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from .config import read_yaml
+from common.detect.config import read_yaml
 
 
 class CameraError(ValueError):

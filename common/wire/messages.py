@@ -22,8 +22,9 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from common.detect.config import MAX_MESSAGE_BYTES
+
 SCHEMA_VERSION = 1
-MAX_MESSAGE_BYTES = 256 << 20  # zenoh carries more; nothing in the graph needs it (a 4000x3000 PNG is ~30 MB)
 _DTYPES = {"uint8", "int32", "int64", "float32", "float64"}
 
 
@@ -92,7 +93,7 @@ class Plan:
 
 @dataclass
 class ClusterData:
-    """One cluster on the wire (see common.clustering.Cluster)."""
+    """One cluster on the wire (see common.detect.clustering.Cluster)."""
     id: int
     model: int
     idx: np.ndarray

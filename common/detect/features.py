@@ -15,9 +15,8 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from .camera import Camera, undistort_points
-from .config import ExtractionConfig
-from .messages import MAX_MESSAGE_BYTES
+from common.detect.camera import Camera, undistort_points
+from common.detect.config import MAX_MESSAGE_BYTES, ExtractionConfig
 
 MAX_IMAGE_BYTES = MAX_MESSAGE_BYTES  # an image file larger than a message could carry is refused unread
 Image.MAX_IMAGE_PIXELS = None  # Pillow only reads headers here; extraction.max_pixels is the cap (check_pixels)

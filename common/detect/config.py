@@ -18,6 +18,9 @@ class ConfigError(ValueError):
     """A configuration key or value that does not exist or does not parse."""
 
 
+MAX_MESSAGE_BYTES = 256 << 20  # zenoh carries more; nothing in the graph needs it (a 4000x3000 PNG is ~30 MB)
+
+
 @dataclass(frozen=True)
 class ExtractionConfig:
     """OpenCV SIFT parameters (OpenCV's defaults; ``nfeatures = 0`` keeps every keypoint).

@@ -4,8 +4,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .camera import Camera, project_to_image
-from .models import ModelDatabase
+from common.detect.camera import Camera, project_to_image
+from common.models.database import ModelDatabase
 
 _EDGES = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
 

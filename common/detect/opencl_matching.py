@@ -1,10 +1,10 @@
 """Exact matching on OpenCL: the exact ``NB`` nearest rows of every model, for every query feature.
 
 ``NB`` = 2 is the paper's GPU matcher (``brute``'s two nearest per model); ``NB`` = k gives the exact global
-k nearest (``exact``, the ``moped`` rule computed exactly: ``common.matching.global_top_k``). One program is
+k nearest (``exact``, the ``moped`` rule computed exactly: ``common.detect.matching.global_top_k``). One program is
 built per ``NB``, when first asked for.
 
-The kernel computes exactly what ``common.matching.exact_nearest_per_model`` computes in numpy, bit for bit:
+The kernel computes exactly what ``common.detect.matching.exact_nearest_per_model`` computes in numpy, bit for bit:
 dot products of the uint8 descriptors in float32 are exact integers (every partial sum is below 2^24,
 whatever the order or fusion), and the distance 2 - 2 ((q.d x 1/|q|) x 1/|d|) is formed from them by the
 same correctly rounded float32 operations in the same order (``FP_CONTRACT OFF`` outside the dot products:
@@ -24,8 +24,8 @@ import sys
 
 import numpy as np
 
-from .config import MatchingConfig
-from .models import ModelDatabase
+from common.detect.config import MatchingConfig
+from common.models.database import ModelDatabase
 
 KERNEL = r"""
 #pragma OPENCL FP_CONTRACT OFF
