@@ -44,7 +44,7 @@ from pathlib import Path
 
 import zenoh
 
-from bench.data import EXAMPLE, RESULTS, ROOT, progress, pyplot, stop_process
+from bench.data import EXAMPLE, RESULTS, ROOT, LaunchStderr, progress, pyplot, stop_process
 from common.wire.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
 from common.wire.topics import Topics
 from launcher.demo import ensure_demo
@@ -195,25 +195,6 @@ def cpu_between(a: CpuSnapshot, b: CpuSnapshot) -> dict:
 
 # -- the run -----------------------------------------------------------------------------------------------
 
-class _Stderr:
-    def __init__(self, stream):
-        self.lines: list[str] = []
-        self.endpoint = None
-        self.ready = threading.Event()
-        threading.Thread(target=self._read, args=(stream,), daemon=True).start()
-
-    def _read(self, stream):
-        for line in stream:
-            self.lines.append(line.rstrip("\n"))
-            if "graph listening on " in line:
-                self.endpoint = line.split("graph listening on ")[1].split()[0]
-            if "graph ready" in line:
-                self.ready.set()
-
-    def tail(self, n: int = 5) -> str:
-        return " | ".join(self.lines[-n:])
-
-
 @dataclass
 class Results:
     """What came back, in arrival order."""
@@ -234,7 +215,7 @@ def measure(frames: int = 36, warmup: int = 10, window: int = 8, data: str = "au
            "--json", "--seed", "0", *inp["launch_args"]]
     t_start = time.monotonic()
     launch = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    err = _Stderr(launch.stderr)
+    err = LaunchStderr(launch.stderr)
     printed = []
     threading.Thread(target=lambda: [printed.append(1) for _ in launch.stdout], daemon=True).start()
     attached: dict[str, subprocess.Popen] = {}

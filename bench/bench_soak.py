@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import zenoh
 
-from bench.data import RESULTS, ROOT, progress, pyplot, stop_process
+from bench.data import RESULTS, ROOT, LaunchStderr, progress, pyplot, stop_process
 from common.detect.camera import Camera
 from common.wire.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
 from common.wire.topics import Topics
@@ -129,23 +129,6 @@ class SoakResult:
         return next(s for n, s in self.samples if n >= self.warmup)
 
 
-class _Stderr:
-    def __init__(self, stream):
-        self.lines: list[str] = []
-        self.endpoint = None
-        self.ready = threading.Event()
-        self._thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
-        self._thread.start()
-
-    def _read(self, stream):
-        for line in stream:
-            self.lines.append(line.rstrip("\n"))
-            if "graph listening on " in line:
-                self.endpoint = line.split("graph listening on ")[1].split()[0]
-            if "graph ready" in line:
-                self.ready.set()
-
-
 def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: int = 4, warmup: int = 200,
          sample_every: int = 100, report_every: int = 500, stall_s: float = 120.0,
          dataflow: str | None = None) -> SoakResult:
@@ -155,7 +138,7 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
            "--listen", "tcp/127.0.0.1:0", "--json", "--models", str(models), "--seed", "0",
            "--intrinsics", f"{camera.fx!r},{camera.fy!r},{camera.cx!r},{camera.cy!r}"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    err = _Stderr(proc.stderr)
+    err = LaunchStderr(proc.stderr)
     result.stderr = err.lines
 
     def read_stdout():

@@ -3,6 +3,7 @@ results go, progress lines and plotting."""
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,3 +45,25 @@ def stop_process(proc: subprocess.Popen, sig: int = signal.SIGTERM, grace: float
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+class LaunchStderr:
+    """A launched graph's stderr, read on a thread of its own: its lines, the endpoint once it listens, and
+    ``ready`` once an external-source graph says every stage is up."""
+
+    def __init__(self, stream):
+        self.lines: list[str] = []
+        self.endpoint = None
+        self.ready = threading.Event()
+        threading.Thread(target=self._read, args=(stream,), daemon=True).start()
+
+    def _read(self, stream):
+        for line in stream:
+            self.lines.append(line.rstrip("\n"))
+            if "graph listening on " in line:
+                self.endpoint = line.split("graph listening on ")[1].split()[0]
+            if "graph ready" in line:
+                self.ready.set()
+
+    def tail(self, n: int = 5) -> str:
+        return " | ".join(self.lines[-n:])
