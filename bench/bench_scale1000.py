@@ -5,8 +5,9 @@
 
 The databases are the scale benchmark's (``moped bench scale``): the first N card models, generated as
 ``bench.scenes.card_database`` does and kept on disk (``bench.card_cache``), and so are the images: Rotation
-piles at 1400x1050 of 100 instances of the first 20 models. For each size and each index variant (a
-``matching`` configuration):
+piles at 1400x1050 of 100 instances of the first 20 models. The indexes are cached apart from the user's
+cache (``--cache``, ``~/.cache/moped-flow-scale1000``), where other processes' indexes cannot push them out.
+For each size and each index variant (a ``matching`` configuration):
 
 - **cold build**: a fresh process (``child``) loads the database and builds the MatchIndex with an empty
   index cache, and reports the build time and its memory (VmRSS, VmHWM, and how much of VmRSS is the
@@ -85,8 +86,10 @@ def child(args) -> int:
     from bench.card_cache import card_database
     from common.detect.config import DetectorConfig
     from common.detect.matching import MatchIndex
+    from common.detect import matching
+    matching.build_progress = lambda text: print(f"[bench]   matching process: {text}", file=sys.stderr, flush=True)
     t_import = time.time()
-    db = card_database(args.size, verify=False)
+    db = card_database(args.size)
     t_db = time.time()
     config = DetectorConfig().with_overrides(json.loads(args.overrides)).matching
     index = MatchIndex(db, config)
@@ -102,12 +105,9 @@ def run_child(size: int, overrides: dict, cache_root: Path) -> dict:
     env = {**os.environ, "XDG_CACHE_HOME": str(cache_root), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "2")}
     cmd = [sys.executable, "-m", "bench.bench_scale1000", "child", "--size", str(size),
            "--overrides", json.dumps(overrides), "--spawned", repr(time.time())]
-    out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
+    out = subprocess.run(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)  # its progress: on stderr
     if out.returncode:
-        raise RuntimeError(f"matching process for {size} models {overrides} failed:\n{out.stderr[-3000:]}")
-    for line in out.stderr.splitlines():
-        if line.strip():
-            progress(f"  child: {line.strip()}")
+        raise RuntimeError(f"matching process for {size} models {overrides} failed (exit code {out.returncode})")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -209,9 +209,11 @@ def in_process(sizes, variants, images: int, repeats: int, sample: int, jobs: in
 
     camera = camera_for((1400, 1050))
     frames = []
-    for i in range(images):  # the scale benchmark's images (bench.paper.bench_scale), first 20 models
+    scene_models = min(20, sizes[0])
+    for i in range(images):  # the scale benchmark's images (bench.paper.bench_scale): the first 20 models
         rng = np.random.default_rng([77, i])
-        frames.append(render(rotation_cards(500 + i, 100, [int(s) for s in rng.permutation(20)]), camera, 500 + i))
+        frames.append(render(rotation_cards(500 + i, 100, [int(s) for s in rng.permutation(scene_models)]), camera,
+                             500 + i))
     dbs = {n: card_database(n, jobs=jobs, progress=progress) for n in sizes}
     detectors = {}
     for n in sizes:
@@ -219,6 +221,9 @@ def in_process(sizes, variants, images: int, repeats: int, sample: int, jobs: in
             config = DetectorConfig().with_overrides({**ROTATION_OVERRIDES, **VARIANTS[name]})
             t0 = time.perf_counter()
             detectors[n, name] = Detector(dbs[n], camera, config)
+            first = detectors[n, variants[0]].index
+            if hasattr(first, "_codes"):  # the same uint8 rows in every variant: one copy (memory)
+                detectors[n, name].index._codes = first._codes
             progress(f"{n} models, {name}: index ready in {time.perf_counter() - t0:.1f} s (this process)")
     feats = [extract_features(to_gray(f.image), detectors[sizes[0], variants[0]].config.extraction, camera)
              for f in frames]
@@ -290,7 +295,7 @@ def write_report(result: dict, out: Path) -> Path:
              f"calls, all sizes and variants taking turns per image; nn1 / top-4: share of "
              f"{result['sample']} query descriptors whose exact nearest / 4 nearest rows the index returns.", "",
              "| models | features | index | match ms | vs " + str(small) + " models | nn1 | top-4 | recall | "
-             "precision | cold build s | warm start s (index s) | VmRSS MiB warm (of it mapped index) | VmHWM MiB cold |",
+             "precision | cold build s | warm start s (index s) | VmRSS MiB warm (file-backed: index, libraries) | VmHWM MiB cold |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name in variants:
         for n in sizes:
@@ -342,7 +347,10 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--sample", type=int, default=2000)
     parser.add_argument("--jobs", type=int, default=2, help="card models built at a time")
-    parser.add_argument("--cache", help="the cache root for cards and indexes (default the user's cache)")
+    parser.add_argument("--cache", default=str(Path.home() / ".cache" / "moped-flow-scale1000"),
+                        help="the cache root (XDG_CACHE_HOME) of this benchmark's indexes, apart from the user's "
+                             "cache, whose 16 most recent indexes other processes may push out; the card models "
+                             "are the user's cache's (linked)")
     parser.add_argument("--max-load", type=float, default=1.0)
     parser.add_argument("--quiet", type=float, default=120, help="seconds to wait for the load to fall")
     parser.add_argument("--skip-processes", action="store_true", help="match time, recall and detections only")
@@ -354,9 +362,13 @@ def main(argv=None) -> int:
     t0 = time.time()
     sizes = sorted(int(s) for s in args.sizes.split(","))
     variants = [v.strip() for v in args.variants.split(",")]
-    if args.cache:
-        os.environ["XDG_CACHE_HOME"] = args.cache
+    cards = cache_dir() / "cards"
+    os.environ["XDG_CACHE_HOME"] = args.cache
     cache = cache_dir().parent
+    if not (cache / "moped-flow" / "cards").exists():
+        (cache / "moped-flow").mkdir(parents=True, exist_ok=True)
+        cards.mkdir(parents=True, exist_ok=True)
+        os.symlink(cards, cache / "moped-flow" / "cards")
     history_file = cache / "moped-flow" / "scale1000-builds.json"
     history = json.loads(history_file.read_text()) if history_file.is_file() else {}
     load_start = wait_quiet(args.max_load, args.quiet)
