@@ -201,7 +201,7 @@ def _index_name(digest: str, shape: tuple, config: MatchingConfig) -> str:
     elif config.index == "hnsw-pq":
         name = f"hnswpq-{rows}-pq{config.pq_bytes}-m{m}-ef{ef}"
     else:
-        name = f"ivfhnsw-{rows}-nlist{ivf_lists(shape[0], config.ivf_nlist)}"
+        name = f"ivfhnsw-{rows}-nlist{ivf_lists(shape[0], config.ivf_nlist)}-sq8direct"
     return f"{name}-faiss{faiss.__version__}"
 
 
@@ -269,6 +269,7 @@ def _build_index(codes: np.ndarray, config: MatchingConfig, name: str):
         graph = faiss.IndexIVFScalarQuantizer(quantizer, d, nlist, faiss.ScalarQuantizer.QT_8bit_direct)
         graph.own_fields = True
         quantizer.this.disown()  # the IVF index owns (and frees, and writes) its quantiser
+        graph.by_residual = False  # the rows themselves as bytes (residuals would not fit QT_8bit_direct)
         graph.cp.max_points_per_centroid = 64
         sample = codes[::max(1, n // (64 * nlist))]
     t0 = time.perf_counter()
