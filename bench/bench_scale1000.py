@@ -50,9 +50,10 @@ VARIANTS = {
     "hnsw-pq32-ef32": {"matching.index": "hnsw-pq", "matching.pq_bytes": 32, "matching.rerank": 16,
                        "matching.hnsw_ef": 32},
     "ivf-hnsw-np8": {"matching.index": "ivf-hnsw", "matching.ivf_nprobe": 8},
+    "ivf-hnsw-np16": {"matching.index": "ivf-hnsw", "matching.ivf_nprobe": 16},
     "ivf-hnsw-np32": {"matching.index": "ivf-hnsw", "matching.ivf_nprobe": 32},
 }
-DEFAULT_VARIANTS = "hnsw,hnsw-ef16,hnsw-m8,ivf-hnsw-np8,ivf-hnsw-np32"
+DEFAULT_VARIANTS = "hnsw,hnsw-ef16,hnsw-m8,hnsw-m8-ef16,hnsw-pq32,hnsw-pq32-ef32,ivf-hnsw-np8,ivf-hnsw-np16,ivf-hnsw-np32"
 
 
 def loadavg() -> list[float]:
