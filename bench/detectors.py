@@ -13,14 +13,14 @@ import numpy as np
 
 from common.detect.camera import Camera
 from common.detect.clustering import cluster_matches
-from common.detect.config import DetectorConfig
+from common.detect.config import INDEX_SEED, DetectorConfig
 from common.detect.features import extract_features, to_gray
-from common.detect.geometry import reprojection_errors_sq
+from common.detect.geometry import box_corners
 from common.detect.matching import Matches, match_features
 from common.detect.merging import filter_poses, merge_clusters
-from common.models.database import Model
-from common.detect.pipeline import Detection, DetectionResult, Detector
+from common.detect.pipeline import DetectionResult, Detector, name_detections, to_detections
 from common.detect.pose import estimate_poses
+from common.models.builders import card_points
 
 _FLANN_LSH = 6
 
@@ -40,19 +40,11 @@ def single_pass(detector: Detector, image: np.ndarray) -> DetectionResult:
     poses = estimate_poses(clusters, K, one, cfg.seed, pass_index=0, pool=detector.pool)
     t.append(time.perf_counter())
     final = filter_poses(matches, poses, K, cfg.filter, detector.corners)
-    objects = _detections(detector.db.names, matches, final, K, cfg.fine.max_error_sq)
+    objects = to_detections(detector.db, matches, final, K, cfg.fine.max_error_sq)
     t.append(time.perf_counter())
     steps = ("extract", "match", "cluster", "pose", "filter")
     return DetectionResult(objects, {s: (b - a) * 1000 for s, a, b in zip(steps, t, t[1:])},
                            {"features": len(features), "matches": len(matches), "clusters": len(clusters)})
-
-
-def _detections(names, matches: Matches, hypotheses, K, inlier_error_sq: float) -> list[Detection]:
-    out = []
-    for h in hypotheses:
-        err = reprojection_errors_sq(K, h.rvec, h.tvec, matches.xyz[h.support], matches.xy[h.support])
-        out.append(Detection(names[h.model], h.rvec, h.tvec, h.score, int(np.sum(err < inlier_error_sq))))
-    return out
 
 
 def make_binary_feature(kind: str, frame: bool):
@@ -78,21 +70,16 @@ class BinaryDetector:
         self.names, points, descs, rows, self.corners = [], [], [], [], []
         for i, (name, face, width) in enumerate(faces):
             kps, desc = face_feature.detectAndCompute(to_gray(face), None)
-            h, w = face.shape[:2]
-            s = width / w
-            xy = np.array([k.pt for k in kps], np.float64)
-            xyz = np.column_stack([(xy[:, 0] + 0.5 - w / 2) * s, (xy[:, 1] + 0.5 - h / 2) * s, np.zeros(len(xy))])
+            xyz, bbox = card_points(np.array([k.pt for k in kps], np.float64), face.shape, width)
             self.names.append(name)
-            points.append(xyz.astype(np.float32))
+            points.append(xyz)
             descs.append(desc)
-            rows.append(np.full(len(xy), i, np.int32))
-            half = np.array([width / 2, h * s / 2, 0.0])
-            box = Model(name, np.zeros((0, 3)), np.zeros((0, 128)), np.stack([-half, half]))
-            self.corners.append(box.bbox_corners())
+            rows.append(np.full(len(xyz), i, np.int32))
+            self.corners.append(box_corners(bbox))
         self.points = np.concatenate(points)
         self.descriptors = np.concatenate(descs)
         self.model_of_row = np.concatenate(rows)
-        cv2.setRNGSeed(20100503)
+        cv2.setRNGSeed(INDEX_SEED)
         self.index = cv2.flann_Index(self.descriptors, dict(algorithm=_FLANN_LSH, table_number=6, key_size=12,
                                                             multi_probe_level=1))
 
@@ -122,7 +109,7 @@ class BinaryDetector:
         merged = merge_clusters(matches, coarse, K, cfg.merge)
         fine = estimate_poses(merged, K, cfg.fine, cfg.seed, pass_index=1)
         final = filter_poses(matches, fine, K, cfg.filter, self.corners)
-        objects = _detections(self.names, matches, final, K, cfg.fine.max_error_sq)
+        objects = name_detections(self.names, matches, final, K, cfg.fine.max_error_sq)
         t.append(time.perf_counter())
         return DetectionResult(objects, {s: (b - a) * 1000 for s, a, b in zip(("extract", "match", "pose"), t, t[1:])},
                                {"features": len(kps), "matches": len(matches)})

@@ -18,6 +18,10 @@ class ConfigError(ValueError):
     """A configuration key or value that does not exist or does not parse."""
 
 
+# OpenCV's RNG seed before each randomised index build (FLANN's kd-trees, the benchmarks' LSH tables): any
+# constant, so that an index depends on its database alone.
+INDEX_SEED = 20100503
+
 MAX_MESSAGE_BYTES = 256 << 20  # zenoh carries more; nothing in the graph needs it (a 4000x3000 PNG is ~30 MB)
 
 

@@ -61,6 +61,14 @@ def reprojection_errors_sq(K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
     return err
 
 
+def box_corners(bbox: np.ndarray) -> np.ndarray:
+    """The eight corners (8, 3) of the box ``bbox`` (min corner, max corner), in the order cv2 box drawing
+    expects; ``bbox``'s dtype."""
+    lo, hi = np.asarray(bbox)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])],
+                    dtype=lo.dtype)
+
+
 BOX_FACE_NAMES = ("FRONT", "BACK", "LEFT", "RIGHT", "TOP", "BOTTOM")
 
 

@@ -33,12 +33,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.detect.config import MatchingConfig
+from common.detect.config import INDEX_SEED, MatchingConfig
 from common.detect.features import Features
 from common.models.database import ModelDatabase, cache_dir, normalized_descriptors
 
 _FLANN_KDTREE = 1
-_TREE_SEED = 20100503  # any constant: trees depend on the database alone
 
 
 @dataclass
@@ -88,7 +87,7 @@ class MatchIndex:
                 self._opencl = opencl_matcher(db, config, self._rows, self._inv_rows)
 
     def _build(self, descriptors: np.ndarray):
-        cv2.setRNGSeed(_TREE_SEED)
+        cv2.setRNGSeed(INDEX_SEED)
         return cv2.flann_Index(descriptors, dict(algorithm=_FLANN_KDTREE, trees=self.config.trees))
 
     def _parallel(self, fn, queries: np.ndarray):

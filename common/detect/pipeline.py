@@ -72,14 +72,21 @@ def format_result(image: str, objects: list[Detection], timings_ms: dict, latenc
     return "\n".join(lines)
 
 
-def to_detections(db: ModelDatabase, matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,
-                  inlier_error_sq: float) -> list[Detection]:
-    """Final hypotheses as named detections; ``inliers`` counts support under the fine pass's error bound."""
+def name_detections(names: list[str], matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,
+                    inlier_error_sq: float) -> list[Detection]:
+    """Final hypotheses as detections named ``names[model]``; ``inliers`` counts support under the fine
+    pass's error bound."""
     out = []
     for h in hypotheses:
         err = reprojection_errors_sq(K, h.rvec, h.tvec, matches.xyz[h.support], matches.xy[h.support])
-        out.append(Detection(db.models[h.model].name, h.rvec, h.tvec, h.score, int(np.sum(err < inlier_error_sq))))
+        out.append(Detection(names[h.model], h.rvec, h.tvec, h.score, int(np.sum(err < inlier_error_sq))))
     return out
+
+
+def to_detections(db: ModelDatabase, matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,
+                  inlier_error_sq: float) -> list[Detection]:
+    """``name_detections`` with the database's model names."""
+    return name_detections(db.names, matches, hypotheses, K, inlier_error_sq)
 
 
 class Detector:

@@ -100,26 +100,34 @@ def view_features(gray: np.ndarray, config: ExtractionConfig = ExtractionConfig(
     return Features(np.concatenate(xy), np.concatenate(desc))
 
 
-def build_planar_model(image: np.ndarray, width: float, name: str,
-                       config: ExtractionConfig = ExtractionConfig(), tilts: tuple[float, ...] = VIEW_TILTS) -> Model:
-    """A flat card of ``width`` metres whose front face is ``image`` (height = width x aspect).
+def card_points(xy: np.ndarray, shape: tuple, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """3D points (N, 3) float32 of face-image pixels ``xy`` on a flat card ``width`` metres wide whose face
+    image has ``shape``, and the card's bounding box (2, 3).
 
-    Model frame: origin at the card centre, x right along the image, y down the image, z = 0 on the card,
+    Card frame: origin at the card centre, x right along the image, y down the image, z = 0 on the card,
     so identity rotation with translation (0, 0, d) shows the card upright, facing the camera.
     """
+    h, w = shape[:2]
+    scale = width / w
+    xyz = np.zeros((len(xy), 3), np.float32)
+    xyz[:, 0] = (xy[:, 0] + 0.5 - w / 2.0) * scale  # OpenCV: pixel centres at integers
+    xyz[:, 1] = (xy[:, 1] + 0.5 - h / 2.0) * scale
+    half = np.array([width / 2.0, h * scale / 2.0, 0.0], np.float32)
+    return xyz, np.stack([-half, half])
+
+
+def build_planar_model(image: np.ndarray, width: float, name: str,
+                       config: ExtractionConfig = ExtractionConfig(), tilts: tuple[float, ...] = VIEW_TILTS) -> Model:
+    """A flat card of ``width`` metres whose front face is ``image`` (height = width x aspect), in
+    ``card_points``' frame."""
     if width <= 0:
         raise ValueError(f"planar model {name}: width must be positive, got {width}")
     gray = to_gray(image)
-    h, w = gray.shape
-    scale = width / w
     features = view_features(gray, config, tilts)
     if len(features) < 10:
         raise ValueError(f"planar model {name}: the image has only {len(features)} SIFT features (need 10)")
-    xyz = np.zeros((len(features), 3), np.float32)
-    xyz[:, 0] = (features.xy[:, 0] + 0.5 - w / 2.0) * scale  # OpenCV: pixel centres at integers
-    xyz[:, 1] = (features.xy[:, 1] + 0.5 - h / 2.0) * scale
-    half = np.array([width / 2.0, h * scale / 2.0, 0.0], np.float32)
-    return Model(name, xyz, features.descriptors, np.stack([-half, half]))
+    xyz, bbox = card_points(features.xy, gray.shape, width)
+    return Model(name, xyz, features.descriptors, bbox)
 
 
 def face_points(xy: np.ndarray, shape: tuple, centre: np.ndarray, right: np.ndarray, down: np.ndarray,

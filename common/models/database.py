@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.detect.geometry import box_corners
+
 NATIVE_SUFFIX = ".moped.npz"
 XML_SUFFIX = ".moped.xml"
 FORMAT_VERSION = 1
@@ -52,10 +54,8 @@ class Model:
         return self.points.nbytes + self.descriptors.nbytes + self.bbox.nbytes
 
     def bbox_corners(self) -> np.ndarray:
-        """The eight corners (8, 3) of the bounding box, in the order cv2 box drawing expects."""
-        lo, hi = self.bbox
-        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])],
-                        dtype=np.float32)
+        """The eight corners (8, 3) of the bounding box (``box_corners``), float32."""
+        return box_corners(self.bbox)
 
 
 def descriptors_to_uint8(desc: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from common.detect.geometry import box_faces, rvec_to_matrix
+from common.detect.geometry import box_corners, box_faces, rvec_to_matrix
 
 
 @dataclass
@@ -211,7 +211,7 @@ def model_views(points: np.ndarray, bbox: np.ndarray, title: str, panel: int = 3
     centre, radius = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
     f = panel * 1.6
     K = np.array([[f, 0, panel / 2 - 0.5], [0, f, panel / 2 - 0.5], [0, 0, 1.0]])
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    corners = box_corners(np.stack([lo, hi]))
     edges = [(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1]
     y = (points[:, 1] - lo[1]) / max(hi[1] - lo[1], 1e-9)
     colours = cv2.applyColorMap(np.clip(y * 255, 0, 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO)
