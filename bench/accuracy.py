@@ -309,12 +309,12 @@ def score_frame(world: World, frame: Frame, detections: list[Detection], seed: i
                "size_px": size_px(world.extent[det.model], det.tvec, f),
                "tilt_deg": view_tilt_deg(kind, det.rvec, det.tvec), "score": float(det.score), "inliers": det.inliers}
         if d not in by_det:
-            row["why"] = _why_false(world, frame, det)
+            row["why"] = _why_false(frame, det)
         dets.append(row)
     return {"seed": seed, "scene": index, "instances": instances, "detections": dets}
 
 
-def _why_false(world: World, frame: Frame, det: Detection) -> str:
+def _why_false(frame: Frame, det: Detection) -> str:
     """What a false detection is: the right object badly posed (``pose``), or an absent one (``absent``)."""
     same = [inst for inst in frame.truth if inst.model == det.model]
     if not same:

@@ -288,7 +288,7 @@ def write_report(result: dict, out: Path) -> Path:
              f"at the start, {result['load_end']} at the end; during the match timings "
              f"{result['in_process']['match_load'][0]} -> {result['in_process']['match_load'][1]}. "
              f"`python -m bench.bench_scale1000 {result['argv']}`, {result['wall_s'] / 60:.0f} min.", "",
-             f"Databases: the first N card models of `moped bench scale` (`card_database`): "
+             "Databases: the first N card models of `moped bench scale` (`card_database`): "
              + ", ".join(f"{n} models = {feats[n]} features" for n in sizes)
              + f". Images: {len(result['in_process']['features'])} Rotation piles at 1400x1050, 100 instances of the "
              f"first 20 models ({', '.join(map(str, result['in_process']['features']))} features). Match time: "

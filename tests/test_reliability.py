@@ -23,7 +23,10 @@ import cv2
 import numpy as np
 import zenoh
 
-from common.wire.messages import (ClusterData, DetectionData, Detections, EndOfStream, Frame, MatchesMsg, Work, encode)
+from common.detect.clustering import Cluster
+from common.detect.matching import Matches
+from common.detect.pipeline import Detection
+from common.wire.messages import Detections, EndOfStream, Frame, MatchesMsg, Work, encode
 from launcher.demo import ensure_demo
 from launcher.graph import free_endpoint
 from stages.node import Inbox, graph_info, session_config
@@ -123,13 +126,13 @@ def test_stages_die_within_a_second_of_their_launcher_killed_mid_frame(tmp_path)
     print(f"every stage gone {time.time() - killed:.2f} s after kill -9 of the launcher")
 
 
-def test_a_result_and_a_token_of_another_run_are_ignored_and_only_this_runs_frames_print(tmp_path):
+def test_a_result_and_a_token_of_another_run_are_ignored_and_only_this_runs_frames_print():
     demo, launch, endpoint, session, graph = external_graph()
     images = sorted(demo.images.iterdir())[:3]
     try:
         # What an orphan of graph A does once it reconnects: its token, then its old result for frame 0.
         stale_token = session.liveliness().declare_token("moped/alive/a0a0a0a0a0a0a0a0/extraction")
-        stale = Detections(0, "STALE-FRAME-FROM-GRAPH-A", [DetectionData("card11", np.zeros(3), np.ones(3), 9.0, 99)])
+        stale = Detections(0, "STALE-FRAME-FROM-GRAPH-A", [Detection("card11", np.zeros(3), np.ones(3), 9.0, 99)])
         put(session, "moped/detections", stale, "a0a0a0a0a0a0a0a0", graph.database_hash)
         send_frames(session, graph, images)
         results = launch.results()
@@ -162,7 +165,7 @@ def test_a_models_folder_changed_under_the_graph_changes_no_result(tmp_path):
     assert any("stage matching is live again" in line for line in launch.stderr)
 
 
-def test_a_stage_with_another_model_database_refuses_to_join_in_one_line(tmp_path):
+def test_a_stage_with_another_model_database_refuses_to_join_in_one_line():
     demo = ensure_demo()
     spec = {"node": "matching", "stage": "matching", "endpoint": "tcp/127.0.0.1:9", "models": str(demo.models),
             "run": "0123456789abcdef", "database": "f" * 32}
@@ -204,8 +207,8 @@ def test_forged_work_is_refused_or_given_up_at_its_deadline_and_every_frame_comp
     session, graph = client(endpoint)
     rng = np.random.default_rng(1)
     K = np.array([[700.0, 0, 320], [0, 700, 240], [0, 0, 1]])
-    clusters = [ClusterData(i, 0, np.arange(400), rng.uniform(0, 640, (400, 2)).astype(np.float32),
-                            rng.uniform(-0.1, 0.1, (400, 3)).astype(np.float32)) for i in range(3000)]
+    clusters = [Cluster(i, 0, np.arange(400), rng.uniform(0, 640, (400, 2)).astype(np.float32),
+                        rng.uniform(-0.1, 0.1, (400, 3)).astype(np.float32)) for i in range(3000)]
     try:
         for worker in ("coarse.0", "coarse.1"):
             absurd = Work(10**6, "coarse", 0, worker, K, {"iterations": 10**9, "confidence": 1 - 1e-12}, 0,
@@ -226,7 +229,7 @@ def test_forged_work_is_refused_or_given_up_at_its_deadline_and_every_frame_comp
 
 # 5, 11. Small (or huge) messages that exhaust memory.
 
-def test_forged_matches_and_far_future_detections_leave_memory_bounded_and_results_unchanged(tmp_path):
+def test_forged_matches_and_far_future_detections_leave_memory_bounded_and_results_unchanged():
     demo, launch, endpoint, session, graph = external_graph()
     images = sorted(demo.images.iterdir())[:2]
     pids = {name: stage_pid(endpoint, name) for name in ("clustering", "sink")}
@@ -236,8 +239,9 @@ def test_forged_matches_and_far_future_detections_leave_memory_bounded_and_resul
         # 15,000 matches of one model, one per 50 px cell: mean shift's seeds x matches, held in blocks.
         xy = np.stack(np.meshgrid(np.arange(125) * 50.0, np.arange(120) * 50.0), -1).reshape(-1, 2)[:15000]
         n = len(xy)
-        spread = MatchesMsg(10**6, "spread", np.arange(n, dtype=np.int32), np.arange(n, dtype=np.int64),
-                            np.zeros(n, np.int32), xy.astype(np.float32), np.zeros((n, 3), np.float32))
+        spread = MatchesMsg(10**6, "spread", Matches(np.arange(n, dtype=np.int32), np.arange(n, dtype=np.int64),
+                                                     np.zeros(n, np.int32), xy.astype(np.float32),
+                                                     np.zeros((n, 3), np.float32)))
         planned = []
         session.declare_subscriber("moped/plan/coarse", lambda sample: planned.append(sample))
         put(session, "moped/matches", spread, graph.run_id, graph.database_hash)
@@ -296,7 +300,7 @@ def test_idle_connections_to_the_router_lock_out_neither_a_restarted_stage_nor_a
     assert not any("cannot connect" in line for line in worker_err.splitlines()), worker_err
 
 
-def test_an_absent_router_or_a_nonsense_endpoint_is_one_line_and_a_non_zero_exit(tmp_path):
+def test_an_absent_router_or_a_nonsense_endpoint_is_one_line_and_a_non_zero_exit():
     closed = free_endpoint("tcp/127.0.0.1:0")  # a port nothing listens on
     cases = [(["worker", "--connect", "nonsense"], "moped: error: --connect 'nonsense': not a zenoh endpoint"),
              (["worker", "--connect", closed, "--connect-wait", "1"],
@@ -346,7 +350,7 @@ def test_an_inbox_holds_at_most_its_bytes_dropping_the_oldest_or_making_the_send
     assert not sender.is_alive() and [box.get(0.01), box.get(0.01)] == [1, 2] and box.dropped == 0
 
 
-def test_an_attached_worker_follows_its_endpoint_into_the_next_graph_and_does_its_work(tmp_path):
+def test_an_attached_worker_follows_its_endpoint_into_the_next_graph_and_does_its_work():
     endpoint = free_endpoint("tcp/127.0.0.1:0")
     demo = ensure_demo()
     first = Launch("--source", "external", "--models", str(demo.models), *DEMO_CAMERA, "--listen", endpoint)

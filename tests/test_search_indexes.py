@@ -35,7 +35,8 @@ def queries_of(db: ModelDatabase, seed: int = 1) -> Features:
     return Features(rng.uniform(0, 640, (len(desc), 2)).astype(np.float32), desc)
 
 
-def test_an_inverted_file_that_scans_every_list_and_reranks_every_row_is_the_exact_search(cache):
+@pytest.mark.usefixtures("cache")
+def test_an_inverted_file_that_scans_every_list_and_reranks_every_row_is_the_exact_search():
     db = tiny_database()
     features = queries_of(db)
     exact = MatchIndex(db, MatchingConfig(mode="exact"))

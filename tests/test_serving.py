@@ -127,7 +127,8 @@ def test_a_database_fetched_in_many_chunks_into_an_empty_cache_is_the_graphs(gra
     assert serving.fetch_database(session, Topics(), info.database_hash, "0" * 64) == folder
 
 
-def test_matching_against_the_fetched_database_is_identical_to_matching_against_the_local_one(graph, empty_cache):
+@pytest.mark.usefixtures("empty_cache")
+def test_matching_against_the_fetched_database_is_identical_to_matching_against_the_local_one(graph):
     demo, _, session, info = graph
     config = DetectorConfig().with_overrides(info.config)
     fetched, _ = load_database(serving.fetch_database(session, Topics(), info.database_hash, info.database_blob))

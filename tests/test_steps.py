@@ -163,14 +163,14 @@ def test_brute_and_moped_agree_on_clear_matches(cards):
         np.testing.assert_allclose(result.objects[0].tvec, results["brute"].objects[0].tvec, atol=1e-3)
 
 
-def _card_matches(model_index, n=60, seed=0):
+def _card_points(n=60, seed=0):
     rng = np.random.default_rng(seed)
     xyz = np.column_stack([rng.uniform(-0.1, 0.1, (n, 2)), np.zeros(n)]).astype(np.float32)
     return xyz
 
 
 def test_pose_filter_merges_two_hypotheses_of_one_instance():
-    xyz = _card_matches(0)
+    xyz = _card_points()
     rvec, tvec = np.array([0.1, 0.2, 0.0]), np.array([0.0, 0.0, 0.5])
     uv, _ = project_points(CAMERA.K, rvec, tvec, xyz)
     n = len(xyz)
@@ -187,7 +187,7 @@ def test_pose_filter_merges_two_hypotheses_of_one_instance():
 def test_a_look_alike_living_on_a_stronger_objects_features_is_dropped_and_a_separate_one_kept():
     # The same 30 image features matched to model 0 (the object there) and to model 1 (a look-alike), and 20
     # more features matched to model 1 alone elsewhere in the image (a second, real object).
-    xyz = _card_matches(0, 30)
+    xyz = _card_points(30)
     uv, _ = project_points(CAMERA.K, np.zeros(3), np.array([0.0, 0.0, 0.5]), xyz)
     query = np.concatenate([np.arange(30), np.arange(30), np.arange(30, 50)]).astype(np.int32)
     model = np.repeat(np.array([0, 1, 1], np.int32), [30, 30, 20])
@@ -200,7 +200,7 @@ def test_a_look_alike_living_on_a_stronger_objects_features_is_dropped_and_a_sep
 
 
 def test_assignment_keeps_two_separate_instances():
-    xyz = _card_matches(0, 40)
+    xyz = _card_points(40)
     n = len(xyz)
     t1, t2 = np.array([-0.15, 0, 0.6]), np.array([0.15, 0, 0.6])
     uv = np.vstack([project_points(CAMERA.K, np.zeros(3), t, xyz)[0] for t in (t1, t2)])

@@ -131,7 +131,7 @@ def test_stages_still_take_only_their_own_wiring(doc, tmp_path, edit, message):
         parse(bad, tmp_path)
 
 
-def test_the_launcher_runs_a_node_as_python_path_args_in_the_dataflow_folder(tmp_path):
+def test_the_launcher_runs_a_node_as_python_path_args_in_the_dataflow_folder():
     spec = NodeSpec(node="nearest", stage="user", endpoint="tcp/127.0.0.1:7450", prefix="moped/", queue_size=4,
                     credentials="/abs/graph.credentials", run="r1", database="d1",
                     options={"path": "/flows/nearest.py", "args": ["--max-distance", "2"], "env": {"LEVEL": "3"},

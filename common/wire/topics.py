@@ -27,8 +27,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-PASSES = ("coarse", "fine")
-SCALABLE = ("extraction", "matching", *PASSES)  # the stages whose processes attach and leave at run time
+SCALABLE = ("extraction", "matching", "coarse", "fine")  # the stages whose processes attach and leave at run time
 
 
 @dataclass(frozen=True)
