@@ -13,6 +13,7 @@ from common.detect.matching import MatchIndex, Matches, match_features
 from common.detect.merging import assign_matches, drop_shared, filter_poses
 from common.models.database import Model, ModelDatabase
 from common.detect.pipeline import Detector
+from common.detect import pose
 from common.detect.pose import Hypothesis
 from common.scenes.synthetic import CardPlacement, card_texture, render_scene
 
@@ -211,17 +212,31 @@ def test_assignment_keeps_two_separate_instances():
     assert sorted(len(h.support) for h in out) == [n, n]
 
 
-def test_same_seed_same_poses_and_seed_changes_samples(cards):
+def test_same_seed_same_samples_and_poses_and_another_seed_other_samples_of_the_same_points(cards, monkeypatch):
     textures, db = cards
     image = render_scene(CAMERA.K, (640, 480), [
         CardPlacement(textures[0], 0.2, np.array([0.3, 0.1, 0.0]), np.array([-0.12, 0.0, 0.6])),
         CardPlacement(textures[1], 0.2, np.array([-0.2, 0.3, 0.1]), np.array([0.12, 0.02, 0.65]))], seed=3)
-    a = Detector(db, CAMERA, DetectorConfig(seed=7)).detect(image).objects
-    b = Detector(db, CAMERA, DetectorConfig(seed=7)).detect(image).objects
-    assert [o.model for o in a] == [o.model for o in b] == ["card0", "card1"]
+    ransac, drawn = pose.cv2.solvePnPRansac, []
+
+    def recorded(xyz, xy, *args, **kwargs):  # the points in the order RANSAC draws its samples from
+        drawn[-1].append(xy.copy())
+        return ransac(xyz, xy, *args, **kwargs)
+
+    monkeypatch.setattr(pose.cv2, "solvePnPRansac", recorded)
+    runs = []
+    for seed in (7, 7, 8):  # on one thread: the clusters in one order
+        drawn.append([])
+        runs.append(Detector(db, CAMERA, DetectorConfig(seed=seed, threads=1)).detect(image).objects)
+    (a, b, c), (draws_a, draws_b, draws_c) = runs, drawn
+    assert [o.model for o in a] == [o.model for o in b] == [o.model for o in c] == ["card0", "card1"]
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x.tvec, y.tvec)
         np.testing.assert_array_equal(x.rvec, y.rvec)
+    assert len(draws_a) == len(draws_b) > 0 and all(np.array_equal(x, y) for x, y in zip(draws_a, draws_b))
+    first_a, first_c = draws_a[0], draws_c[0]
+    assert not np.array_equal(first_a, first_c)
+    np.testing.assert_array_equal(np.unique(first_a, axis=0), np.unique(first_c, axis=0))
 
 
 def test_quaternion_round_trip_and_convention():
