@@ -127,10 +127,11 @@ STAGES_IN_TURN = ["extraction", "matching", "clustering", "coarse.0", "merging",
                   "source"]
 
 
-def test_every_stage_type_killed_in_turn_is_restarted_and_no_frame_is_lost(tmp_path):
+def test_each_stage_type_killed_in_turn_restarts_and_all_120_frames_print_once_with_the_fault_free_result(tmp_path):
     demo = ensure_demo()
     (tmp_path / "in").mkdir()
     images = repeated(sorted(demo.images.iterdir()), 15, tmp_path / "in")
+    assert len(images) == 120
     launch = Launch("--models", str(demo.models), "--intrinsics", "700,700,320,240",
                     "--source", f"images:{tmp_path / 'in'}")
     endpoint = launch.wait_listening()
@@ -154,17 +155,14 @@ def test_every_stage_type_killed_in_turn_is_restarted_and_no_frame_is_lost(tmp_p
         results = launch.results()
     finally:
         session.close()
-    dropped = {int(m.group(1)): m.group(4) for line in launch.stderr if (m := DROPPED.search(line))}
-    printed = [r["image"] for r in results]
-    assert len(printed) == len(set(printed)), "a frame printed twice"
-    assert sorted([images.index(Path(p)) for p in printed] + list(dropped)) == list(range(len(images))), \
+    dropped = [line for line in launch.stderr if DROPPED.search(line)]
+    assert dropped == []  # a frame in flight at a kill is sent again (the source retries twice) and finishes
+    assert sorted(images.index(Path(r["image"])) for r in results) == list(range(len(images))), \
         "".join(launch.stderr)
-    assert all(re.fullmatch(r"in flight when \S+ died \(signal 9\), after 2 retries", r) for r in dropped.values())
     assert_same(results, by_image(results, in_process(demo.models, demo.camera, images), images))
     for node in STAGES_IN_TURN:
         assert any(f"stage {node} died (signal 9); restart 1 in 0.5 s" in line for line in launch.stderr)
-    print(f"{len(STAGES_IN_TURN)} processes killed, {len(results)} frames completed, {len(dropped)} dropped: "
-          f"{sorted(set(dropped.values()))}")
+    print(f"{len(STAGES_IN_TURN)} processes killed, {len(results)} of {len(images)} frames printed once, none dropped")
 
 
 def test_a_live_source_faster_than_the_graph_drops_older_frames_and_the_newest_wins(tmp_path):
