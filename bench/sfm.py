@@ -159,6 +159,15 @@ def photo_rotations(built: dict, truth: dict) -> tuple[np.ndarray, float]:
     return A, float(max(rotation_angle_deg(A, x) for x in As))
 
 
+def frame_error_deg(shape, A: np.ndarray) -> float:
+    """How far (degrees) the model's axes are from the true object's, given the rotation ``A`` from the
+    model frame to the true frame: both have y down along the floor's normal, so for a box the nearest of
+    its four headings about y counts, for a can (round about y) only the tilt of y."""
+    if isinstance(shape, Box):
+        return min(rotation_angle_deg(rvec_to_matrix(np.array([0.0, k * np.pi / 2, 0.0])), A) for k in range(4))
+    return float(np.degrees(np.arccos(min(1.0, abs(A[1, 1])))))
+
+
 def fit_to_surface(shape, points: np.ndarray, A: np.ndarray, b0: np.ndarray) -> dict:
     """The similarity x_true = A' (s x) + b that best puts the model's points on the true surface (robust
     least squares, from the rotation ``A`` and offset ``b0``): its scale, rotation, offset and the points'
@@ -205,6 +214,7 @@ def build_world(seed: int, root: Path) -> tuple[list[PhotoSet], list[dict], list
                    scale_error=1.0 / fit["scale"] - 1.0, focal=result.focal, focal_error=result.focal / ps.camera.fx - 1.0,
                    spread_deg=spread_deg, surface_mm_median=fit["surface_mm_median"],
                    surface_mm_p90=fit["surface_mm_p90"], up_deg=float(np.degrees(np.arccos(min(1.0, abs(fit["A"][1, 1]))))),
+                   frame_deg=frame_error_deg(shape, fit["A"]),
                    origin_mm=float(np.linalg.norm(fit["b"]) * 1000),
                    tie={"A": fit["A"].tolist(), "b": fit["b"].tolist()})
         progress(f"sfm seed {seed}: {name}: {row['build_s']:.0f} s, scale {row['scale_error']:+.2%}, "
@@ -266,15 +276,16 @@ def report(results: dict, elapsed_s: float) -> str:
              f"{len(builds)} objects, {PHOTOS} photos each at {PHOTO_SIZE[0]}x{PHOTO_SIZE[1]}; {elapsed_s:.0f} s.", "",
              "## Targets", "", "| measure | target | result | met |", "|---|---|---|---|"]
     scale = max((abs(r["scale_error"]) for r in done), default=None)
-    spread_mm = max((r["surface_mm_p90"] for r in done), default=None)
-    spread_deg = max((r["spread_deg"] for r in done), default=None)
+    surface_mm = max((r["surface_mm_p90"] for r in done), default=None)
+    origin_mm = max((r["origin_mm"] for r in done), default=None)
+    frame_deg = max((r["frame_deg"] for r in done), default=None)
     build_s = max((r["build_s"] for r in builds), default=None)
     t = tally(frames["sfm"])
     rows = [("scale error (worst object)", "<= 1%", _fmt(scale, ".2%"), scale is not None and scale <= 0.01),
-            ("frame: one rigid transform puts the model on the object (worst: 90% of points within; photo rotations)",
-             "2 mm, 0.5 deg",
-             f"{_fmt(spread_mm, '.1f')} mm, {_fmt(spread_deg, '.2f')} deg",
-             spread_mm is not None and spread_mm <= 2 and spread_deg <= 0.5),
+            ("frame: the model's frame on the true object's (worst origin, worst axes; 90% of points within, "
+             "after one similarity)", "2 mm, 0.5 deg",
+             f"{_fmt(origin_mm, '.1f')} mm, {_fmt(frame_deg, '.2f')} deg; {_fmt(surface_mm, '.1f')} mm",
+             origin_mm is not None and origin_mm <= 2 and frame_deg <= 0.5 and surface_mm <= 2),
             ("detection recall at 1 cm / 3 deg", ">= 0.9", f"{_fmt(t['recall'], '.2f')} ({t['found']}/{t['instances']})",
              t["recall"] is not None and t["recall"] >= 0.9),
             ("detection precision", ">= 0.97", f"{_fmt(t['precision'], '.3f')} ({t['detections'] - t['false']}/{t['detections']})",
@@ -295,16 +306,16 @@ def report(results: dict, elapsed_s: float) -> str:
                      f"{x['false']}/{x['detections']} | {_fmt(x['precision'], '.3f')} | {_fmt(x['t_err_mm'], '.1f')} | "
                      f"{_fmt(x['r_err_deg'], '.1f')} |")
     lines += ["", "## Every object", "",
-              "| object | EXIF | background | photos | points | scale error | focal error | surface mm (90%) | rotation spread deg "
-              "| up deg | origin mm | build s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| object | EXIF | background | photos | points | scale error | focal error | surface mm (90%) | origin mm "
+              "| axes deg | up deg | photo rotation spread deg | build s |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in builds:
         if "error" in r:
             lines.append(f"| {r['name']} | {'yes' if r['exif'] else 'no'} | {'cluttered' if r['cluttered'] else 'plain'} "
-                         f"| failed: {r['error']} | | | | | | | | {r['build_s']:.0f} |")
+                         f"| failed: {r['error']} | | | | | | | | | {r['build_s']:.0f} |")
             continue
         lines.append(f"| {r['name']} | {'yes' if r['exif'] else 'no'} | {'cluttered' if r['cluttered'] else 'plain'} | "
                      f"{r['photos']} | {r['points']} | {r['scale_error']:+.2%} | {r['focal_error']:+.2%} | "
-                     f"{r['surface_mm_p90']:.1f} | {r['spread_deg']:.2f} | {r['up_deg']:.2f} | {r['origin_mm']:.1f} | "
+                     f"{r['surface_mm_p90']:.1f} | {r['origin_mm']:.1f} | {r['frame_deg']:.2f} | {r['up_deg']:.2f} | {r['spread_deg']:.2f} | "
                      f"{r['build_s']:.0f} |")
     return "\n".join(lines) + "\n"
 

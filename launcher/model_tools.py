@@ -61,7 +61,20 @@ def cmd_build_sfm(args) -> int:
         fail(str(exc))
     report(result.model, write_native_model(result.model, args.out),
            f"{len(result.poses)} photos, focal {result.focal:.1f} px, scale {result.scale:.5g} m per unit, box")
+    write_sfm_preview(result, Path(args.photos), Path(args.preview or Path(args.out) / f"{args.name}.preview.png"))
     return 0
+
+
+def write_sfm_preview(result, photo_dir: Path, path: Path, count: int = 4) -> None:
+    """The model drawn into ``count`` of its photos, spread round the object (``model_preview``)."""
+    import cv2
+    from common.scenes.overlay import model_preview
+    names = sorted(result.poses)
+    picked = [names[round(i * len(names) / count)] for i in range(min(count, len(names)))]
+    photos = [(n, read_image(str(photo_dir / n)), *result.poses[n]) for n in picked]
+    if not cv2.imwrite(str(path), model_preview(photos, result.model, result.camera)):
+        fail(f"{path}: cannot write the preview image (unknown extension or folder)")
+    print(f"preview: the model's points and box in {len(picked)} of its photos -> {path}")
 
 
 def find_model(models: str, name: str):
@@ -77,7 +90,9 @@ def cmd_show(args) -> int:
     model = find_model(args.models, args.name)
     if not cv2.imwrite(args.out, model_views(model.points, model.bbox, model.name)):
         fail(f"{args.out}: cannot write the image (unknown extension or folder)")
-    print(f"{model.name}: {len(model.points)} points -> {args.out}")
+    size = " x ".join(f"{v:.3f}" for v in model.bbox[1] - model.bbox[0])
+    print(f"{model.name}: {len(model.points)} points, box {size} m" + (f"; {model.source}" if model.source else "")
+          + f" -> {args.out}")
     return 0
 
 
@@ -124,6 +139,8 @@ def add_model_commands(model: argparse._SubParsersAction, build: argparse._SubPa
     cam.add_argument("--intrinsics", help="fx,fy,cx,cy of that camera (no distortion)")
     p.add_argument("--masks", metavar="MASKS_DIR", help="a mask per photo (PHOTO.png or STEM.png, non-zero on the "
                                                         "object): features elsewhere are not used")
+    p.add_argument("--preview", metavar="PNG", help="where to draw the model into four of its photos "
+                                                    "(default OUT/NAME.preview.png)")
     p.set_defaults(func=cmd_build_sfm)
 
     p = model.add_parser("show", help="draw a model's points from four viewpoints into an image")

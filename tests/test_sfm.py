@@ -6,6 +6,8 @@ The sfm model's frame is its own (centred on its points' bounding box, y along t
 tied to the truth's frame once, by the rigid transform that best maps the photos' poses in the model frame
 onto their true poses (no scale: the model's metric scale is under test too).
 """
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -140,14 +142,14 @@ def test_a_box_top_is_not_taken_for_the_floor_but_the_floor_is():
 
 def test_sfm_frame_is_upright_and_metric(built):
     """y of the model frame is the truth's y (the table's normal, down); the bounding box is the object's
-    (the box's to 3%; the can's label has no features close to its top rim); the origin is within a few
-    millimetres of the truth's."""
+    to 3%, the can's too, although its label has no features close to its top rim (its top comes from
+    the outline in the photos); the origin is within a few millimetres of the truth's."""
     for name, size in (("box", SIZE), ("can", (2 * RADIUS, HEIGHT, 2 * RADIUS))):
         _, result, (A, b), _ = built[name]
         assert A[1, 1] > np.cos(np.radians(1.0)), name
         ratio = np.sort(result.model.bbox[1] - result.model.bbox[0]) / np.sort(size)
-        assert np.all(ratio < 1.03) and np.all(ratio > (0.97 if name == "box" else 0.85)), (name, ratio)
-        assert np.linalg.norm(b) < (0.003 if name == "box" else 0.01), (name, b)
+        assert np.all(ratio < 1.03) and np.all(ratio > 0.97), (name, ratio)
+        assert np.linalg.norm(b) < 0.003, (name, b)
         assert len(result.model.points) > 150
         repeats = np.unique(result.model.points, axis=0, return_counts=True)[1]
         assert repeats.max() > 1  # points keep several views' descriptors
@@ -198,3 +200,21 @@ def test_marker_spec_and_scale_are_checked(built):
         build_sfm_model(built["root"] / "box", "x", marker="DICT_NOPE:0.05")
     with pytest.raises(SfmError, match="either"):
         build_sfm_model(built["root"] / "box", "x")
+
+
+def test_cli_build_records_its_scale_and_draws_a_preview(built, tmp_path, capsys):
+    """``model build sfm`` writes the model and a preview of it drawn into four photos; ``model show``
+    prints the box and how the scale was set."""
+    out = tmp_path / "models"
+    assert main(["model", "build", "sfm", str(built["root"] / "box"), "--name", "cli_box", "--out", str(out),
+                 "--scale-length", "0.16"]) == 0
+    preview = cv2.imread(str(out / "cli_box.preview.png"))
+    assert preview.shape == (960, 1280, 3)  # 2 x 2 photos of 640 x 480
+    photo = cv2.imread(str(built["root"] / "box" / "photo_00.jpg"))
+    assert np.abs(preview[:480, :640].astype(int) - photo).mean() > 1.0  # the points and box are drawn on it
+    capsys.readouterr()
+    assert main(["model", "show", "cli_box", "--models", str(out), "--out", str(tmp_path / "show.png")]) == 0
+    line = capsys.readouterr().out
+    dims = sorted(float(v) for v in re.search(r"box ([\d.]+) x ([\d.]+) x ([\d.]+) m", line).groups())
+    assert dims[-1] == 0.16 and np.allclose(dims, sorted(SIZE), rtol=0.03), line
+    assert "from --scale-length 0.16 m, the box's longest edge" in line and "30 of 30 photos" in line

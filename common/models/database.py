@@ -33,11 +33,13 @@ class ModelError(ValueError):
 
 @dataclass
 class Model:
-    """One object model: ``points`` (N, 3) float32 metres, ``descriptors`` (N, 128) uint8."""
+    """One object model: ``points`` (N, 3) float32 metres, ``descriptors`` (N, 128) uint8; ``source``
+    says how it was made (photos, camera, scale) when a builder knows more than the arrays show."""
     name: str
     points: np.ndarray
     descriptors: np.ndarray
     bbox: np.ndarray = None  # (2, 3): min corner, max corner
+    source: str = ""
 
     def __post_init__(self):
         self.points = np.ascontiguousarray(self.points, dtype=np.float32).reshape(-1, 3)
@@ -130,7 +132,8 @@ def write_native_model(model: Model, directory: str | Path) -> Path:
     path = directory / f"{model.name}{NATIVE_SUFFIX}"
     with open(path, "wb") as f:
         np.savez(f, format_version=np.int32(FORMAT_VERSION), name=np.array(model.name),
-                 points=model.points, descriptors=model.descriptors, bbox=model.bbox)
+                 points=model.points, descriptors=model.descriptors, bbox=model.bbox,
+                 **({"source": np.array(model.source)} if model.source else {}))
     return path
 
 
@@ -142,6 +145,7 @@ def read_native_model(path: str | Path) -> Model:
             if version != FORMAT_VERSION:
                 raise ModelError(f"model file {path}: format version {version}, expected {FORMAT_VERSION}")
             arrays = {k: data[k] for k in ("name", "points", "descriptors", "bbox")}
+            source = str(data["source"]) if "source" in data.files else ""
     except ModelError:
         raise
     except KeyError as exc:
@@ -157,7 +161,7 @@ def read_native_model(path: str | Path) -> Model:
         if points.dtype.kind not in "fiu" or points.ndim != 2 or points.shape[1] != 3 \
                 or not np.all(np.isfinite(points)):
             raise ValueError(f"points must be (N, 3) finite numbers, got {points.shape} {points.dtype}")
-        return Model(str(arrays["name"]), arrays["points"], arrays["descriptors"], arrays["bbox"])
+        return Model(str(arrays["name"]), arrays["points"], arrays["descriptors"], arrays["bbox"], source)
     except ValueError as exc:
         raise ModelError(f"model file {path}: {exc}") from None
 

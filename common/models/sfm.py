@@ -19,7 +19,9 @@ side), drops the background and puts the points in the object's frame, metric:
   image-down direction); z and x lie along the sides of the smallest rectangle around the points'
   footprint, z the side pointing most nearly away from the first photo's camera, x = y cross z. So the
   identity rotation shows the object about as the first photo does, upright.
-- origin at the centre of the points' bounding box in those axes, the box reaching down to the floor.
+- origin at the centre of the object's bounding box in those axes: the points' box, its top (and, without
+  a floor, its bottom) moved out to where the footprint's outline lies on an edge in the photos
+  (``outline_height``: texture stops short of the rims, a plain top has no features), the bottom on the floor.
 - scale: ``scale_length`` is the true length of the longest bounding-box edge, or ArUco markers of known
   side printed beside the object (triangulated from every photo that sees them).
 """
@@ -53,6 +55,8 @@ class SfmOptions:
     ``plane_tolerance`` is relative to the median camera-to-object distance (0.004 at 0.5 m: 2 mm);
     points within 3 tolerances of the plane are background. ``object_gap`` (also relative to that
     distance) joins the object's points into one group; the objects around it stand farther apart.
+    ``silhouette_reach``: how far (times the points' height) above and below its points the object's top
+    and bottom are looked for in the photos (``outline_height``; 0: the points' box as it is).
     ``min_pair_inliers`` and ``min_pose_inliers`` are COLMAP's thresholds for starting a model and adding
     a photo, lowered for photos with a few hundred features each. The bounding box spans each axis from its
     ``quantile`` to its ``1 - quantile`` point (stray points beyond it, e.g. at the silhouette, are dropped).
@@ -66,17 +70,20 @@ class SfmOptions:
     min_pose_inliers: int = 15
     descriptors_per_point: int = 4
     quantile: float = 0.01
+    silhouette_reach: float = 0.25
     seed: int = 0
     extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
 
 
 @dataclass
 class SfmResult:
-    """A built model and the poses (R, t: model frame to camera frame, metres) of the photos it came from."""
+    """A built model, the poses (R, t: model frame to camera frame, metres) of the photos it came from and
+    the camera they were reconstructed with (OpenCV's pixel convention)."""
     model: Model
     poses: dict[str, tuple[np.ndarray, np.ndarray]]
     focal: float
     scale: float
+    camera: Camera
 
 
 def stderr_progress(message: str) -> None:
@@ -455,6 +462,83 @@ def bounding_box(xyz: np.ndarray, axes: np.ndarray, plane, quantile: float) -> t
     return lo, hi
 
 
+def footprint_outline(xyz: np.ndarray, axes: np.ndarray, count: int = 160) -> np.ndarray:
+    """``count`` points evenly spaced along the convex hull of the points' footprint, as (x, z) in the object
+    axes: the outline of the object's top face if it is a prism standing on the floor."""
+    uv = (xyz @ axes[[0, 2]].T).astype(np.float32)
+    hull = cv2.convexHull(uv).reshape(-1, 2).astype(np.float64)
+    edges = np.roll(hull, -1, axis=0) - hull
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(edges, axis=1))]
+    s = np.linspace(0.0, arc[-1], count, endpoint=False)
+    k = np.searchsorted(arc, s, side="right") - 1
+    return hull[k] + edges[k] * ((s - arc[k]) / np.maximum(arc[k + 1] - arc[k], 1e-12))[:, None]
+
+
+def image_gradient(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The x and y gradient (Sobel) of the image smoothed by a 1 px Gaussian."""
+    blurred = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
+    return cv2.Sobel(blurred, cv2.CV_32F, 1, 0), cv2.Sobel(blurred, cv2.CV_32F, 0, 1)
+
+
+def outline_edge_profile(gradient: tuple[np.ndarray, np.ndarray], project: Callable[[np.ndarray], np.ndarray],
+                         outline: np.ndarray, axes: np.ndarray, heights: np.ndarray) -> np.ndarray:
+    """For each height (along the object's y axis, in the world's units), the mean image gradient across
+    the outline lifted to that height and projected into the photo (``project``: world points (N, 3) to
+    pixels (N, 2), NaN where not in front of the camera); NaN where the outline leaves the photo."""
+    gx, gy = gradient
+    n, m = len(heights), len(outline)
+    local = np.zeros((n, m, 3))
+    local[..., 0], local[..., 1], local[..., 2] = outline[None, :, 0], heights[:, None], outline[None, :, 1]
+    uv = project(local.reshape(-1, 3) @ axes).reshape(n, m, 2)
+    tangent = np.roll(uv, -1, axis=1) - np.roll(uv, 1, axis=1)
+    normal = np.stack([-tangent[..., 1], tangent[..., 0]], -1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-9)
+    h, w = gx.shape
+    inside = np.all(np.isfinite(uv), -1) & (uv[..., 0] >= 1) & (uv[..., 0] < w - 2) & (uv[..., 1] >= 1) & (uv[..., 1] < h - 2)
+    maps = np.where(inside[..., None], uv, -10.0).astype(np.float32)
+    sx = cv2.remap(gx, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR)
+    sy = cv2.remap(gy, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR)
+    across = np.abs(sx * normal[..., 0] + sy * normal[..., 1])
+    profile = np.where(inside, across, 0.0).sum(1) / np.maximum(inside.sum(1), 1)
+    return np.where(inside.all(1), profile, np.nan)
+
+
+def outline_height(views: list[tuple[tuple, Callable]], xyz: np.ndarray, axes: np.ndarray,
+                   heights: np.ndarray) -> tuple[float, int]:
+    """Of candidate ``heights`` (along the object's y axis), the one where the object's top or bottom face
+    is, from its outline in the photos: texture rarely reaches an object's rims, and a plain top has no
+    features at all, so the points stop short of them. In each photo the footprint's outline lifted to the
+    right height lies on an edge (the face against the sides, the background or the floor); each photo's
+    profile, divided by its median, is summed and the best candidate wins. Returns it and how many photos
+    voted (none: the first candidate)."""
+    outline = footprint_outline(xyz, axes)
+    total, used = np.zeros(len(heights)), 0
+    for gradient, project in views:
+        profile = outline_edge_profile(gradient, project, outline, axes, heights)
+        if not np.all(np.isfinite(profile)) or np.median(profile) <= 0:
+            continue
+        total += profile / np.median(profile)
+        used += 1
+    return (float(heights[int(np.argmax(total))]) if used else float(heights[0])), used
+
+
+def photo_views(rec, photo_dir: Path) -> list[tuple[tuple, Callable]]:
+    """Each reconstructed photo's ``image_gradient`` and its projection of world points to OpenCV pixels."""
+    views = []
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        m, camera = image.cam_from_world().matrix(), rec.cameras[image.camera_id]
+
+        def project(points, m=m, camera=camera):
+            cam = points @ m[:, :3].T + m[:, 3]
+            uv = np.asarray(camera.img_from_cam(np.where(cam[:, 2:] > 1e-9, cam, [0.0, 0.0, 1.0])), np.float64) - 0.5
+            uv[cam[:, 2] <= 1e-9] = np.nan
+            return uv
+        views.append((image_gradient(to_gray(read_image(str(photo_dir / image.name)))), project))
+    return views
+
+
 def parse_marker_spec(spec: str) -> tuple[int, float]:
     """``"DICT_4X4_50:0.04"`` (an OpenCV ArUco dictionary and the markers' black side in metres)."""
     name, sep, side = spec.partition(":")
@@ -503,6 +587,16 @@ def to_model_frame(poses: dict, xyz: np.ndarray, axes: np.ndarray, origin: np.nd
     points = scale * (xyz - origin) @ axes.T
     moved = {name: (R @ axes.T, scale * (R @ origin + t)) for name, (R, t) in poses.items()}
     return points, moved
+
+
+def reconstruction_camera(rec, given: Camera | None) -> Camera:
+    """The camera the photos were reconstructed with: the calibrated one as given, else COLMAP's pinhole
+    (its pixel centres at +0.5) in OpenCV's convention."""
+    if given is not None:
+        return given
+    c = next(iter(rec.cameras.values()))
+    return Camera(c.focal_length_x, c.focal_length_y, c.principal_point_x - 0.5, c.principal_point_y - 0.5,
+                  width=c.width, height=c.height)
 
 
 def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None = None, marker: str | None = None,
@@ -559,6 +653,14 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
     lo, hi = bounding_box(xyz, axes, plane, options.quantile)
     inside = np.all((xyz @ axes.T > lo - tolerance) & (xyz @ axes.T < hi + tolerance), axis=1)
     xyz, desc = xyz[inside], [d for d, k in zip(desc, inside) if k]
+    if options.silhouette_reach > 0:
+        views, reach = photo_views(rec, photo_dir), options.silhouette_reach * (hi[1] - lo[1])
+        top, voted = outline_height(views, xyz, axes, np.linspace(lo[1], lo[1] - reach, 121))
+        bottom = hi[1] if plane is not None else outline_height(views, xyz, axes, np.linspace(hi[1], hi[1] + reach, 121))[0]
+        progress(f"silhouette: top {(lo[1] - top) / (hi[1] - lo[1]):.1%} of the points' height above their highest"
+                 + ("" if plane is not None else f", bottom {(bottom - hi[1]) / (hi[1] - lo[1]):.1%} below their lowest")
+                 + f", from the outline in {voted} photos")
+        lo, hi = np.r_[lo[0], top, lo[2]], np.r_[hi[0], bottom, hi[2]]
     origin = axes.T @ ((lo + hi) / 2)
     scale = (scale_length / float(np.max(hi - lo)) if scale_length is not None
              else marker_side / marker_side_length(rec, photo_dir, dictionary))
@@ -566,7 +668,12 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
     points, desc = np.repeat(points, [len(d) for d in desc], axis=0), np.concatenate(desc)
     half = scale * (hi - lo) / 2
     focal = float(np.mean([c.mean_focal_length() for c in rec.cameras.values()]))
+    box = " x ".join(f"{2 * v:.3f}" for v in half)
     progress(f"cleaning: {len(xyz)} object points ({len(points)} descriptors) from {len(poses)} photos "
-             f"({'floor removed' if plane else 'no floor found'}, {len(planes)} background planes), "
-             f"box {' x '.join(f'{2 * v:.3f}' for v in half)} m")
-    return SfmResult(Model(name, points, desc, np.stack([-half, half])), moved, focal, scale)
+             f"({'floor removed' if plane else 'no floor found'}, {len(planes)} background planes), box {box} m")
+    given = (f"--scale-length {scale_length:g} m, the box's longest edge" if scale_length is not None
+             else f"--marker {marker}")
+    source = (f"sfm: {len(poses)} of {len(names)} photos, focal {focal:.1f} px; scale {scale:.6g} m per "
+              f"reconstruction unit from {given}; box {box} m")
+    return SfmResult(Model(name, points, desc, np.stack([-half, half]), source), moved, focal, scale,
+                     reconstruction_camera(rec, camera))
