@@ -3,6 +3,7 @@
 zenoh:
   listen: tcp/127.0.0.1:7450     # the launcher's router (rmw_zenohd has 7447); others connect here (0 = any free port)
   prefix: moped/
+  shared_memory: buffers         # large messages between this machine's processes: buffers, zenoh or off (README)
   # credentials: graph.credentials  # user:password lines: only these users may join (README, Access)
 models: null                     # a folder of model files; null = the embedded demo's cards
 camera: null                     # ROS camera_info YAML; null = the demo's camera

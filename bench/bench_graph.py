@@ -46,6 +46,12 @@ def in_process(images: list[Path], rounds: int) -> tuple[float, float]:
             detector.detect(read_image(str(p)))
             latencies.append((time.perf_counter() - t0) * 1000)
     progress("in-process latency done; now single-threaded CPU time")
+    return statistics.median(latencies), cpu_seconds_per_frame(db, camera, images, rounds)
+
+
+def cpu_seconds_per_frame(db, camera, images: list[Path], rounds: int = 1) -> float:
+    """Median CPU seconds of one frame's decode + detect on one thread (OpenCV, matching and the pipeline's
+    clusters): the CPU bound of a graph on N cores is N / this."""
     cv2.setNumThreads(1)
     single = Detector(db, camera, DetectorConfig(threads=1).with_overrides({"matching.threads": 1}))
     cpu = []
@@ -55,14 +61,13 @@ def in_process(images: list[Path], rounds: int) -> tuple[float, float]:
             single.detect(read_image(str(p)))
             cpu.append(time.process_time() - c0)
     cv2.setNumThreads(os.cpu_count() or 1)
-    return statistics.median(latencies), statistics.median(cpu)
+    return statistics.median(cpu)
 
 
-def graph_run(images_dir: Path, window: int, extractors: int, cv_threads: int, workers: int = 2) -> dict:
-    """One ``moped launch`` over the frames in ``images_dir``; latency from the results, throughput from
-    their arrival times."""
-    flow = yaml.safe_load((ROOT / "dataflow.yaml").read_text())
-    flow = copy.deepcopy(flow)
+def dataflow_file(path: Path, window: int = 4, extractors: int = 1, workers: int = 2) -> Path:
+    """The shipped dataflow.yaml with the source's window and the extraction and worker replicas changed,
+    written to ``path``."""
+    flow = copy.deepcopy(yaml.safe_load((ROOT / "dataflow.yaml").read_text()))
     for node in flow["nodes"]:
         if node["id"] == "source":
             node["queue_size"] = window
@@ -70,9 +75,17 @@ def graph_run(images_dir: Path, window: int, extractors: int, cv_threads: int, w
             node["replicas"] = extractors
         if node["id"] in ("coarse", "fine"):
             node["replicas"] = workers
-    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
-        yaml.safe_dump(flow, f)
-    cmd = [sys.executable, "-m", "launcher.cli", "launch", f.name, "--listen", "tcp/127.0.0.1:0", "--json",
+    path.write_text(yaml.safe_dump(flow))
+    return path
+
+
+def graph_run(images_dir: Path, window: int, extractors: int, cv_threads: int, workers: int = 2) -> dict:
+    """One ``moped launch`` over the frames in ``images_dir``; latency from the results, throughput from
+    their arrival times."""
+    fd, name = tempfile.mkstemp(suffix=".yaml")
+    os.close(fd)
+    f = dataflow_file(Path(name), window, extractors, workers)
+    cmd = [sys.executable, "-m", "launcher.cli", "launch", str(f), "--listen", "tcp/127.0.0.1:0", "--json",
            "--models", str(EXAMPLE / "models"), "--camera", str(EXAMPLE / "camera.yaml"),
            "--source", f"images:{images_dir}", "--cv-threads", str(cv_threads)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -81,7 +94,7 @@ def graph_run(images_dir: Path, window: int, extractors: int, cv_threads: int, w
         arrivals.append(time.perf_counter())
         latencies.append(json.loads(line)["latency_ms"])
     proc.wait()
-    os.unlink(f.name)
+    f.unlink()
     n = len(arrivals)
     fps = (n - 1) / (arrivals[-1] - arrivals[0]) if n > 1 else float("nan")
     return {"frames": n, "fps": fps, "latency_ms": statistics.median(latencies)}

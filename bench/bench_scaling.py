@@ -44,7 +44,7 @@ from pathlib import Path
 
 import zenoh
 
-from bench.data import EXAMPLE, RESULTS, ROOT, LaunchStderr, progress, pyplot, stop_process
+from bench.data import EXAMPLE, RESULTS, ROOT, SUFFIX_ENCODING, LaunchStderr, progress, pyplot, stop_process
 from common.wire.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
 from common.wire.topics import Topics
 from launcher.demo import ensure_demo
@@ -52,7 +52,6 @@ from stages.node import graph_info, session_config
 
 LAUNCHER = "launcher (router)"
 TICK = os.sysconf("SC_CLK_TCK")
-SUFFIX_ENCODING = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
 # step (timings_ms key) -> the stage whose processes run it
 STEP_STAGE = {"extract": "extraction", "match": "matching", "cluster": "clustering", "coarse": "coarse",
               "merge": "merging", "fine": "fine", "filter": "filtering"}

@@ -34,12 +34,14 @@ import cv2
 import numpy as np
 import zenoh
 
-from bench.data import RESULTS, ROOT, LaunchStderr, progress, pyplot, stop_process
+from bench.bench_scaling import CpuSnapshot, cpu_between
+from bench.data import RESULTS, ROOT, SUFFIX_ENCODING, LaunchStderr, progress, pyplot, stop_process
 from common.detect.camera import Camera
 from common.wire.messages import Detections, EndOfStream, Frame, FrameDropped, MessageError, decode, encode
 from common.wire.topics import Topics
 from launcher.demo import ensure_demo
 from stages.node import graph_info, session_config
+from stages.shared_memory import DEFAULT_MODE, SharedMemory
 
 LAUNCHER = "launcher (router)"
 
@@ -56,18 +58,23 @@ def soak_images(out: Path, scale: float = 0.5) -> tuple[list[Path], Camera]:
         path = out / p.name
         cv2.imwrite(str(path), image)
         paths.append(path)
-    cam = demo.camera
-    # pixel centres: x' + 0.5 = (x + 0.5) * scale
-    camera = Camera(cam.fx * scale, cam.fy * scale, (cam.cx + 0.5) * scale - 0.5, (cam.cy + 0.5) * scale - 0.5,
-                    width=round(cam.width * scale), height=round(cam.height * scale))
-    return paths, camera
+    return paths, scaled_camera(demo.camera, scale)
 
 
-def rss_kib(pid: int) -> int | None:
-    """VmRSS of a process in KiB (None once it is gone)."""
+def scaled_camera(cam: Camera, scale: float) -> Camera:
+    """The pinhole camera of images resized by ``scale`` (pixel centres: x' + 0.5 = (x + 0.5) * scale)."""
+    return Camera(cam.fx * scale, cam.fy * scale, (cam.cx + 0.5) * scale - 0.5, (cam.cy + 0.5) * scale - 0.5,
+                  width=round(cam.width * scale), height=round(cam.height * scale))
+
+
+def rss_kib(pid: int, what: str = "VmRSS") -> int | None:
+    """VmRSS of a process in KiB (None once it is gone); ``what``: another field of /proc/PID/status
+    (VmHWM: the peak of VmRSS; RssShmem: its shared-memory pages) or of /proc/PID/smaps_rollup (Pss: its
+    resident pages, each shared one divided among the processes mapping it; Pss_Shmem: those of shared
+    memory)."""
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+        for line in Path(f"/proc/{pid}/{'smaps_rollup' if what.startswith('Pss') else 'status'}").read_text().splitlines():
+            if line.startswith(f"{what}:"):
                 return int(line.split()[1])
     except OSError:
         return None
@@ -112,6 +119,11 @@ class SoakResult:
     seconds: float = 0.0  # first frame sent to last frame finished
     latencies_ms: list = field(default_factory=list)
     samples: list = field(default_factory=list)  # (frames finished, {process: RSS KiB})
+    finished_at: list = field(default_factory=list)  # time.monotonic() as each frame finished, in order
+    peak_kib: dict = field(default_factory=dict)  # process -> VmHWM (peak RSS) KiB at the end
+    shmem_kib: dict = field(default_factory=dict)  # process -> RssShmem KiB at the end (shared memory in RSS)
+    pss_kib: dict = field(default_factory=dict)  # process -> Pss KiB at the end (shared pages divided among their users)
+    cpu: dict = field(default_factory=dict)  # bench_scaling.cpu_between from the warm-up's end to the last frame
     warmup: int = 0
     exit_code: int | None = None
     stderr: list = field(default_factory=list)
@@ -119,6 +131,11 @@ class SoakResult:
     @property
     def fps(self) -> float:
         return self.completed / self.seconds if self.seconds else float("nan")
+
+    def steady_fps(self, skip: int) -> float:
+        """Frames per second between the ``skip``-th finished frame and the last (the pipeline full)."""
+        t = self.finished_at[skip:]
+        return (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 and t[-1] > t[0] else float("nan")
 
     def rss(self, at: str) -> dict:
         """RSS KiB per process at ``ready`` (graph ready), ``start`` (after the warm-up) or ``end``."""
@@ -129,14 +146,25 @@ class SoakResult:
         return next(s for n, s in self.samples if n >= self.warmup)
 
 
+def frame_payload(path: Path, raw: bool = False) -> tuple[str, bytes, list]:
+    """(encoding, data, shape) of an image file as a Frame carries it: the file's bytes, or with ``raw`` its
+    decoded pixels (what a camera or video source sends)."""
+    if not raw:
+        return SUFFIX_ENCODING[path.suffix.lower()], path.read_bytes(), []
+    image = cv2.imread(str(path))
+    return "raw", image.tobytes(), list(image.shape)
+
+
 def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: int = 4, warmup: int = 200,
          sample_every: int = 100, report_every: int = 500, stall_s: float = 120.0,
-         dataflow: str | None = None) -> SoakResult:
-    """Run ``frames`` frames (the images in turn) through a graph launched for the purpose; see the module."""
+         dataflow: str | None = None, raw: bool = False, shared_memory: str = DEFAULT_MODE) -> SoakResult:
+    """Run ``frames`` frames (the images in turn, as file bytes or with ``raw`` as pixels) through a graph
+    launched for the purpose with zenoh's ``shared_memory`` mode (stages.shared_memory; this process
+    publishes the frames as a source stage would); see the module."""
     result = SoakResult(frames, warmup=min(warmup, frames))
     cmd = [sys.executable, "-m", "launcher.cli", "launch", *([dataflow] if dataflow else []), "--source", "external",
            "--listen", "tcp/127.0.0.1:0", "--json", "--models", str(models), "--seed", "0",
-           "--intrinsics", f"{camera.fx!r},{camera.fy!r},{camera.cx!r},{camera.cy!r}"]
+           "--intrinsics", f"{camera.fx!r},{camera.fy!r},{camera.cx!r},{camera.cy!r}", "--shared-memory", shared_memory]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     err = LaunchStderr(proc.stderr)
     result.stderr = err.lines
@@ -157,7 +185,8 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
             if proc.poll() is not None or time.time() > deadline:
                 raise RuntimeError("graph did not start: " + " | ".join(err.lines[-5:]))
         topics = Topics()
-        session = zenoh.open(session_config("client", connect=[err.endpoint]))
+        session = zenoh.open(session_config("client", connect=[err.endpoint], shared_memory=shared_memory))
+        shm = SharedMemory(shared_memory)
         graph = graph_info(session)
         cond = threading.Condition()
         done: set[int] = set()
@@ -184,6 +213,7 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
                     if "source" in msg.stamps:
                         result.latencies_ms.append((time.time() - msg.stamps["source"][0]) * 1000)
                 done.add(msg.frame_id)
+                result.finished_at.append(time.monotonic())
                 cond.notify_all()
 
         subs = [session.declare_subscriber(k, on_result) for k in (topics.detections, topics.dropped)]
@@ -194,8 +224,12 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
             time.sleep(0.02)
         pids = graph_processes(proc.pid)
 
+        snapshots = []
+
         def sample():
             result.samples.append((len(done), {name: rss_kib(pid) for name, pid in pids.items()}))
+            if not snapshots and len(done) >= result.warmup:
+                snapshots.append(CpuSnapshot.take(proc.pid, {}))
 
         def wait_below(limit: int):
             with cond:
@@ -211,7 +245,7 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
                         raise RuntimeError(f"no frame finished in {stall_s:.0f} s ({len(done)} of "
                                            f"{result.sent} sent): " + " | ".join(err.lines[-5:]))
 
-        data = [p.read_bytes() for p in images]
+        data = [frame_payload(p, raw) for p in images]
         sample()
         progress(f"graph ready: {len(pids) - 1} stage processes; sending {frames} frames "
                  f"({len(images)} images in turn, at most {window} in flight)")
@@ -221,8 +255,9 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
             wait_below(window - 1)
             now = time.time()
             k = i % len(images)
-            pub.put(encode(Frame(i, str(images[k]), "png", data[k], [], "uint8",
-                                                  {"source": [now, now]}), graph.run_id, graph.database_hash))
+            encoding, blob, shape = data[k]
+            pub.put(shm.payload(encode(Frame(i, str(images[k]), encoding, blob, shape, "uint8", {"source": [now, now]}),
+                                       graph.run_id, graph.database_hash)))
             result.sent += 1
             finished = len(done)
             if finished >= next_sample:
@@ -236,8 +271,12 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
                 next_report += report_every
         wait_below(0)
         result.seconds = time.monotonic() - t0
+        result.cpu = cpu_between(snapshots[0], CpuSnapshot.take(proc.pid, {})) if snapshots else {}
         result.completed = len(done) - len(result.dropped)
         sample()
+        result.peak_kib = {name: rss_kib(pid, "VmHWM") for name, pid in pids.items()}
+        result.shmem_kib = {name: rss_kib(pid, "RssShmem") for name, pid in pids.items()}
+        result.pss_kib = {name: rss_kib(pid, "Pss") for name, pid in pids.items()}
         # every stage still running at the end?
         alive = {name for name, pid in pids.items() if rss_kib(pid) is not None}
         if alive != set(pids):
@@ -250,6 +289,7 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
         end.put(encode(EndOfStream(frames, []), graph.run_id, graph.database_hash))
         result.exit_code = proc.wait(120)
         reader.join(30)
+        err.closed.wait(10)  # the stages' last lines
         for sub in subs:
             sub.undeclare()
         return result

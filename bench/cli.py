@@ -75,6 +75,9 @@ def cmd_bench(args) -> int:
     if args.benchmark == "scaling":
         from .bench_scaling import cmd_scaling
         return cmd_scaling(args)
+    if args.benchmark == "fullsize":
+        from .bench_fullsize import cmd_fullsize
+        return cmd_fullsize(args)
     names = list(BENCHMARKS) if args.benchmark == "all" else [args.benchmark]
     out = Path(args.out) if args.out else RESULTS / ("quick" if args.quick else "")
     try:
@@ -91,8 +94,9 @@ def cmd_bench(args) -> int:
 def add_commands(subparsers) -> None:
     p = subparsers.add_parser("bench", help="the paper's benchmarks (Rotation, Zoom, movies, scalability; 'all'), "
                                             "accuracy on unseen objects and views ('accuracy'), models from photos ('sfm'), "
-                                            "extraction and matching attached at run time ('scaling')")
-    p.add_argument("benchmark", choices=[*BENCHMARKS, "all", "accuracy", "sfm", "scaling"])
+                                            "extraction and matching attached at run time ('scaling'), "
+                                            "full-size frames and shared memory through the graph ('fullsize')")
+    p.add_argument("benchmark", choices=[*BENCHMARKS, "all", "accuracy", "sfm", "scaling", "fullsize"])
     p.add_argument("--suite", choices=["cards", "objects", "all"], default="all", help="accuracy: which scenes")
     p.add_argument("--seeds", default="held-out",
                    help="accuracy: 'held-out' (1000-1007), 'tuning' (0-7), or e.g. '1000-1015' or '3,5' "
@@ -112,5 +116,7 @@ def add_commands(subparsers) -> None:
                                  "(default bench/results, bench/results/quick with --quick)")
     from .bench_scaling import add_options as scaling_options
     scaling_options(p)
+    from .bench_fullsize import add_options as fullsize_options
+    fullsize_options(p)
     p.set_defaults(func=cmd_bench)
 

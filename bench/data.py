@@ -9,6 +9,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT.parent / "shared" / "moped-example"
 RESULTS = ROOT / "bench" / "results"
+SUFFIX_ENCODING = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}  # a Frame's encoding of an image file
 
 
 def run_on_real_data(run, *args) -> int:
@@ -55,6 +56,7 @@ class LaunchStderr:
         self.lines: list[str] = []
         self.endpoint = None
         self.ready = threading.Event()
+        self.closed = threading.Event()  # set at the end of the stream (every process that wrote to it is gone)
         threading.Thread(target=self._read, args=(stream,), daemon=True).start()
 
     def _read(self, stream):
@@ -64,6 +66,7 @@ class LaunchStderr:
                 self.endpoint = line.split("graph listening on ")[1].split()[0]
             if "graph ready" in line:
                 self.ready.set()
+        self.closed.set()
 
     def tail(self, n: int = 5) -> str:
         return " | ".join(self.lines[-n:])

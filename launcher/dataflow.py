@@ -27,6 +27,7 @@ import zenoh
 
 from common.detect.config import read_yaml
 from common.wire.topics import SCALABLE, Topics
+from stages.shared_memory import DEFAULT_MODE, SharedMemoryError, check_mode
 
 # stage -> (its inputs as {name: producing stage/output}, its outputs)
 STAGES: dict[str, tuple[dict[str, str], list[str]]] = {
@@ -42,7 +43,7 @@ STAGES: dict[str, tuple[dict[str, str], list[str]]] = {
 }
 QUEUE_POLICIES = ("backpressure", "drop-oldest")
 TOP_KEYS = {"zenoh", "models", "camera", "config", "nodes"}
-ZENOH_KEYS = {"listen", "prefix", "credentials"}
+ZENOH_KEYS = {"listen", "prefix", "credentials", "shared_memory"}
 NODE_KEYS = {"id", "stage", "replicas", "inputs", "outputs", "queue_size", "queue_policy", "timeout_s"}
 # a node of the user's own (it has a 'path'): its keys, and those of an input's long form
 USER_STAGE = "user"
@@ -101,6 +102,7 @@ class Dataflow:
     config: dict = field(default_factory=dict)
     credentials: str | None = None  # a user:password file (common.wire.access): only its users may join
     folder: str = ""  # the dataflow file's folder (absolute): where the user's own nodes run
+    shared_memory: str = DEFAULT_MODE  # stages.shared_memory's mode: buffers, zenoh or off
 
     def node(self, stage: str) -> NodeDef:
         return next(n for n in self.nodes if n.stage == stage)
@@ -175,10 +177,15 @@ def parse_dataflow(doc, name: str = "dataflow.yaml", base: Path | None = None) -
     def path(value):
         return None if value is None else str((base / value) if base and not Path(value).is_absolute() else value)
 
+    try:
+        shared_memory = check_mode(_text(zen, "shared_memory", f"{name}: zenoh", DEFAULT_MODE),
+                                   f"{name}: zenoh: 'shared_memory'")
+    except SharedMemoryError as exc:
+        raise DataflowError(str(exc)) from None
     return Dataflow(nodes, _text(zen, "listen", f"{name}: zenoh", "tcp/127.0.0.1:7450"),
                     _prefix(_text(zen, "prefix", f"{name}: zenoh", "moped/"), f"{name}: zenoh"),
                     path(_text(doc, "models", name)), path(_text(doc, "camera", name)), config,
-                    path(_text(zen, "credentials", f"{name}: zenoh")), str(folder))
+                    path(_text(zen, "credentials", f"{name}: zenoh")), str(folder), shared_memory)
 
 
 def _inputs(raw, where: str, user: bool) -> tuple[dict, dict]:

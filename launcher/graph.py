@@ -38,6 +38,7 @@ from common.models.database import ModelDatabase, database_hash, snapshot_databa
 from common.wire.topics import SCALABLE, Topics
 from launcher.dataflow import USER_STAGE, Dataflow, DataflowError, NodeDef, load_dataflow
 from stages.node import ConnectError, HeldResults, JoinError, NodeSpec, open_client, session_config
+from stages.shared_memory import DEFAULT_MODE as DEFAULT_SHARED_MEMORY, MODES as SHARED_MEMORY_MODES
 from stages.source import EXTERNAL
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -115,7 +116,8 @@ class Graph:
         deadlines = {p: self.flow.timeout_s(p) for p in ("coarse", "fine")}
         return NodeSpec(node_id, stage, self.endpoint, self.flow.prefix, queue_size, policy,
                         self.config, self.models, self.camera.to_dict(),
-                        {"cv_threads": self.cv_threads, "deadlines": deadlines, **options},
+                        {"cv_threads": self.cv_threads, "deadlines": deadlines,
+                         "shared_memory": self.flow.shared_memory, **options},
                         self.flow.credentials or "", self.run_id, self.database)
 
     def user_spec(self, node: NodeDef) -> NodeSpec:
@@ -169,13 +171,15 @@ class Graph:
         source; returns the sink process."""
         if self.connect:
             try:
-                self.session = open_client(self.connect, self.flow.credentials)
+                self.session = open_client(self.connect, self.flow.credentials,
+                                           shared_memory=self.flow.shared_memory)
             except ConnectError as exc:
                 raise RuntimeError(str(exc)) from None
         else:
             try:
                 self.session = zenoh.open(session_config("router", listen=[self.endpoint],
-                                                         credentials=self.flow.credentials))
+                                                         credentials=self.flow.credentials,
+                                                         shared_memory=self.flow.shared_memory))
             except zenoh.ZError as exc:
                 raise RuntimeError(f"cannot listen on {self.endpoint}: {str(exc).split(' at ')[0]} "
                                    f"(another graph running? use --listen tcp/127.0.0.1:0)") from None
@@ -471,6 +475,8 @@ def cmd_launch(args) -> int:
         flow.listen = args.listen
     if args.credentials:
         flow.credentials = args.credentials
+    if args.shared_memory:
+        flow.shared_memory = args.shared_memory
     check_credentials(flow.credentials)
     models, camera, source = args.models or flow.models, camera_from_args(args), args.source
     if camera is None and flow.camera:
@@ -548,7 +554,7 @@ def cmd_worker(args) -> int:
     name = f"worker-{worker_id}" if stage in ("coarse", "fine") else f"{stage}-{worker_id}"
     spec = NodeSpec(name, stage, args.connect, args.prefix,
                     options={"worker_id": worker_id, "passes": passes, "cv_threads": args.cv_threads,
-                             "connect_wait_s": args.connect_wait},
+                             "connect_wait_s": args.connect_wait, "shared_memory": args.shared_memory},
                     credentials=args.credentials or "")
     import importlib
     import cv2
@@ -567,7 +573,8 @@ def attach_all(args) -> int:
     """``moped worker --stage all``: one extraction, one matching and one worker process (both passes), each
     a ``moped worker`` of its own; a signal is passed on to them, and the exit code is the worst of theirs."""
     common = ["--connect", args.connect, "--prefix", args.prefix, "--connect-wait", str(args.connect_wait),
-              "--cv-threads", str(args.cv_threads)] + (["--credentials", args.credentials] if args.credentials else [])
+              "--cv-threads", str(args.cv_threads), "--shared-memory", args.shared_memory] + \
+        (["--credentials", args.credentials] if args.credentials else [])
     children = []
     for stage in ("extraction", "matching", "both"):
         ids = ["--id", f"{args.id}-{stage}"] if args.id else []
@@ -607,6 +614,9 @@ def add_commands(sub) -> None:
                    "(overrides zenoh.credentials of dataflow.yaml; see README, Access)")
     p.add_argument("--cv-threads", type=int, default=1,
                    help="OpenCV threads per stage process (1 suits pipelining; the cores for one frame at a time)")
+    p.add_argument("--shared-memory", choices=SHARED_MEMORY_MODES, help="zenoh shared memory for large messages "
+                   "between processes of one machine: buffers (default: each stage's own pool), zenoh (zenoh's "
+                   "16 MiB pool) or off (TCP); overrides zenoh.shared_memory of dataflow.yaml")
     p.add_argument("--ros2", nargs="?", type=int, const=0, default=None, metavar="DOMAIN",
                    help="publish images, camera info, TF and detections to ROS 2 as rmw_zenoh does, in ROS domain "
                         "DOMAIN (default 0); with --connect to an rmw_zenohd router, ROS 2 nodes subscribe directly")
@@ -628,4 +638,7 @@ def add_commands(sub) -> None:
     p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
     p.add_argument("--connect-wait", type=float, default=30.0, metavar="S",
                    help="keep trying to reach the graph for S seconds, with back-off (default 30)")
+    p.add_argument("--shared-memory", choices=SHARED_MEMORY_MODES, default=DEFAULT_SHARED_MEMORY,
+                   help="zenoh shared memory with the graph's processes on this machine (default buffers; "
+                        "another machine's are reached over the network whatever it is)")
     p.set_defaults(func=cmd_worker)

@@ -37,6 +37,7 @@ from common.wire.messages import (ClusterData, FrameDropped, Hypotheses, Matches
                              encode)
 from common.detect.scheduler import assign_clusters
 from common.wire.topics import Topics
+from stages.shared_memory import DEFAULT_MODE, SharedMemory, configure as configure_shared_memory
 
 
 INBOX_MESSAGES_PER_FRAME = 16
@@ -47,11 +48,13 @@ ROUTER_ACCEPT_PENDING, ROUTER_ACCEPT_TIMEOUT_MS = 512, 2000
 
 
 def session_config(mode: str, listen: list[str] = (), connect: list[str] = (),
-                   credentials: str | None = None) -> zenoh.Config:
+                   credentials: str | None = None, shared_memory: str = DEFAULT_MODE) -> zenoh.Config:
     """A zenoh configuration with multicast scouting off: processes find each other only through the
     endpoints given (the launcher's listening router on loopback, by default). With a ``credentials``
-    file (common.wire.access), a router admits only its users and a client logs in as its first."""
+    file (common.wire.access), a router admits only its users and a client logs in as its first.
+    ``shared_memory``: stages.shared_memory's mode (``off``: none in this session)."""
     conf = zenoh.Config()
+    configure_shared_memory(conf, shared_memory)
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -105,7 +108,8 @@ def check_endpoint(endpoint: str) -> None:
                            f"e.g. tcp/127.0.0.1:7450)")
 
 
-def open_client(endpoint: str, credentials: str | None = None, wait_s: float = CONNECT_WAIT_S) -> zenoh.Session:
+def open_client(endpoint: str, credentials: str | None = None, wait_s: float = CONNECT_WAIT_S,
+                shared_memory: str = DEFAULT_MODE) -> zenoh.Session:
     """A client session to the router at ``endpoint``, retrying with back-off (0.25 s doubling to 4 s) for
     up to ``wait_s``: a router that is restarting, or busy refusing a flood of idle connections, is waited
     for. ConnectError (one line) when it never answers."""
@@ -113,7 +117,8 @@ def open_client(endpoint: str, credentials: str | None = None, wait_s: float = C
     deadline, pause = time.time() + wait_s, 0.25
     while True:
         try:
-            return zenoh.open(session_config("client", connect=[endpoint], credentials=credentials))
+            return zenoh.open(session_config("client", connect=[endpoint], credentials=credentials,
+                                             shared_memory=shared_memory))
         except zenoh.ZError:
             if time.time() + pause > deadline:
                 hint = " with those credentials (is the graph running there?)" if credentials else \
@@ -251,8 +256,9 @@ class Node:
 
     def __init__(self, spec: NodeSpec):
         self.spec = spec
+        self.shared_memory = SharedMemory(spec.options.get("shared_memory", DEFAULT_MODE))
         self.session = open_client(spec.endpoint, spec.credentials or None,
-                                   float(spec.options.get("connect_wait_s", CONNECT_WAIT_S)))
+                                   float(spec.options.get("connect_wait_s", CONNECT_WAIT_S)), self.shared_memory.mode)
         joined = not spec.run
         if joined:  # started outside the launcher (moped worker): join the graph that is running
             info = graph_info(self.session, spec.prefix)
@@ -315,7 +321,7 @@ class Node:
     def subscribe(self, key: str, expect: type | None = None) -> None:
         """Deliver messages on ``key`` (a key expression) to the loop, decoded as ``expect``."""
         def on_sample(sample: zenoh.Sample) -> None:
-            data = sample.payload.to_bytes()
+            data = self.shared_memory.received(sample.payload)
             self.inbox.put((str(sample.key_expr), data, expect), len(data))
         self._subscribers.append(self.session.declare_subscriber(key, on_sample))
 
@@ -331,7 +337,7 @@ class Node:
                 self._publishers[key] = self.session.declare_publisher(
                     key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
             publisher = self._publishers[key]
-        publisher.put(encode(message, self.spec.run, self.spec.database))
+        publisher.put(self.shared_memory.payload(encode(message, self.spec.run, self.spec.database)))
 
     def decode(self, data: bytes, topic: str, expect: type | None = None):
         """The message in ``data`` if it is of this graph's run and database (else MessageError)."""
@@ -371,6 +377,9 @@ class Node:
     def close(self) -> None:
         if self.inbox.dropped:
             log(self.spec.node, f"dropped {self.inbox.dropped} queued messages (queue_policy drop-oldest)")
+        ways = self.shared_memory.summary()
+        if ways:
+            log(self.spec.node, ways)
         for _, token in self._tokens:
             token.undeclare()
         self._tokens.clear()

@@ -19,6 +19,13 @@ def test_shipped_dataflow_loads_with_replicas_and_queues():
                                              "merging", "fine", "filtering", "sink"]
     assert flow.node("coarse").replicas == 2 and flow.node("source").queue_policy == "backpressure"
     assert flow.listen.startswith("tcp/127.0.0.1:") and flow.prefix == "moped/"
+    assert flow.shared_memory == "buffers"  # stages.shared_memory's default
+
+
+def test_shared_memory_mode_is_read_from_the_zenoh_section(doc):
+    for mode in ("buffers", "zenoh", "off"):
+        doc["zenoh"]["shared_memory"] = mode
+        assert parse_dataflow(doc, "flow.yaml").shared_memory == mode
 
 
 def node(doc, node_id):
@@ -28,6 +35,8 @@ def node(doc, node_id):
 @pytest.mark.parametrize("edit, message", [
     (lambda d: d.update(colour="red"), "unknown key 'colour'"),
     (lambda d: d["zenoh"].update(lisen="x"), "zenoh: unknown key 'lisen'"),
+    (lambda d: d["zenoh"].update(shared_memory="yes"), "zenoh: 'shared_memory': 'yes' is not one of buffers, zenoh, off"),
+    (lambda d: d["zenoh"].update(shared_memory=True), "zenoh: 'shared_memory' must be a string"),
     (lambda d: node(d, "matching").update(replica=2), r"nodes\[2\] \(matching\): unknown key 'replica'"),
     (lambda d: node(d, "matching")["inputs"].update(features="extractor/features"),
      "matching.inputs.features: 'extractor/features' is produced by no node"),
