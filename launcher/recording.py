@@ -341,13 +341,15 @@ def topic_filter(patterns: list[str], flag: str = "--topics"):
     return lambda topic: not keys or any(k.intersects(zenoh.KeyExpr(topic)) for k in keys)
 
 
-def _frame_id(rec: Recorded) -> int | None:
+def _frame_id(rec: Recorded, path: str) -> int | None:
+    """The frame of a recorded message (None for a schemaless payload); RecordingError for a message this
+    build does not read (one of another schema version): every stage would drop it."""
     if rec.encoding != MSGPACK:
         return None
     try:
         return decode(rec.data, rec.topic).frame_id
-    except MessageError:
-        return None
+    except MessageError as exc:
+        raise RecordingError(f"recording {path}: {exc}") from None
 
 
 class _Completions:
@@ -420,7 +422,7 @@ def replay(path: str, session: zenoh.Session, patterns: list[str] = (), rate: fl
                 if rec.encoding not in REPLAYABLE or not wanted(rec.topic) or unwanted(rec.topic) \
                         or rec.log_ns - first_ns < start_ns:
                     continue
-                frame_id = _frame_id(rec)
+                frame_id = _frame_id(rec, path)
                 if frame_id is not None and frame_id >= 0 and frame_id not in sent:
                     if fast:
                         completions.wait(sent, window, stall_s, running)

@@ -4,7 +4,7 @@ import time
 
 from common.detect.clustering import cluster_matches
 from common.wire.messages import MatchesMsg, stamp
-from stages.node import Node, NodeSpec, WorkerPool, matches_from, stage_main
+from stages.node import Node, NodeSpec, WorkerPool, stage_main
 
 
 def run(spec: NodeSpec) -> None:
@@ -16,7 +16,7 @@ def run(spec: NodeSpec) -> None:
     def on_matches(topic: str, msg: MatchesMsg) -> None:
         start = time.time()
         t0 = time.perf_counter()
-        clusters = cluster_matches(matches_from(msg), config.clustering)
+        clusters = cluster_matches(msg.matches, config.clustering)
         ms = (time.perf_counter() - t0) * 1000
         pool.dispatch(msg.frame_id, clusters, camera.K, dataclasses.asdict(config.coarse), config.seed, 0,
                       {**msg.timings_ms, "cluster": ms}, stamp(msg.stamps, "cluster", start),

@@ -47,8 +47,8 @@ def run(spec: NodeSpec) -> None:
         features = extract_features(gray, config.extraction, camera)
         ms = (time.perf_counter() - t0) * 1000
         node.put(node.topics.features(frame.matcher),
-                 FeaturesMsg(frame.frame_id, frame.name, features.xy, features.descriptors, {"extract": ms},
-                             stamp(frame.stamps, "extract", start), {"extraction": process}))
+                 FeaturesMsg(frame.frame_id, frame.name, features, {"extract": ms}, stamp(frame.stamps, "extract", start),
+                             {"extraction": process}))
 
     # subscribed: frames may come. The stage token last: the launcher, which waits for it, starts the source
     # only when the source will see this process among the live ones

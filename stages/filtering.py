@@ -2,9 +2,9 @@
 import time
 
 from common.detect.merging import filter_poses
-from common.wire.messages import DetectionData, Detections, stamp
+from common.wire.messages import Detections, stamp
 from common.detect.pipeline import to_detections
-from stages.node import Node, NodeSpec, PassCollector, matches_from, stage_main
+from stages.node import Node, NodeSpec, PassCollector, stage_main
 
 
 def run(spec: NodeSpec) -> None:
@@ -20,15 +20,14 @@ def run(spec: NodeSpec) -> None:
         if state is None:
             return
         start = time.time()
-        plan, matches = state["plan"], matches_from(state["matches"])
+        plan, matches = state["plan"], state["matches"].matches
         fine_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
         t0 = time.perf_counter()
         final = filter_poses(matches, collector.hypotheses(state), camera.K, config.filter, corners)
         objects = to_detections(db, matches, final, camera.K, config.fine.max_error_sq)
         ms = (time.perf_counter() - t0) * 1000
         node.put(node.topics.detections, Detections(
-            msg.frame_id, state["matches"].name,
-            [DetectionData(o.model, o.rvec, o.tvec, o.score, o.inliers) for o in objects],
+            msg.frame_id, state["matches"].name, objects,
             {**plan.timings_ms, "fine": fine_ms, "filter": ms}, stamp(plan.stamps, "filter", start),
             {**plan.by, "fine": collector.workers(state), "filtering": spec.node}))
 

@@ -3,7 +3,6 @@
 Launched with the graph (``replicas``) or attached at run time (``moped worker --stage matching``)."""
 import time
 
-from common.detect.features import Features
 from common.detect.matching import MatchIndex, match_features
 from common.wire.messages import FeaturesMsg, MatchesMsg, stamp
 from stages.node import Node, NodeSpec, stage_main
@@ -23,11 +22,10 @@ def run(spec: NodeSpec) -> None:
     def on_features(topic: str, msg: FeaturesMsg) -> None:
         start = time.time()
         t0 = time.perf_counter()
-        m = match_features(Features(msg.xy, msg.descriptors), index)
+        matches = match_features(msg.features, index)
         ms = (time.perf_counter() - t0) * 1000
-        node.put(node.topics.matches, MatchesMsg(msg.frame_id, msg.name, m.query, m.row, m.model, m.xy, m.xyz,
-                                                 {**msg.timings_ms, "match": ms}, stamp(msg.stamps, "match", start),
-                                                 {**msg.by, "matching": process}))
+        node.put(node.topics.matches, MatchesMsg(msg.frame_id, msg.name, matches, {**msg.timings_ms, "match": ms},
+                                                 stamp(msg.stamps, "match", start), {**msg.by, "matching": process}))
 
     # subscribed: features may come. The stage token last: the launcher, which waits for it, starts the source
     # only when the source will see this process among the live ones

@@ -4,7 +4,7 @@ import time
 
 from common.detect.merging import merge_clusters
 from common.wire.messages import stamp
-from stages.node import Node, NodeSpec, PassCollector, WorkerPool, matches_from, stage_main
+from stages.node import Node, NodeSpec, PassCollector, WorkerPool, stage_main
 
 
 def run(spec: NodeSpec) -> None:
@@ -20,7 +20,7 @@ def run(spec: NodeSpec) -> None:
         plan = state["plan"]
         coarse_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
         t0 = time.perf_counter()
-        merged = merge_clusters(matches_from(state["matches"]), collector.hypotheses(state), camera.K, config.merge)
+        merged = merge_clusters(state["matches"].matches, collector.hypotheses(state), camera.K, config.merge)
         ms = (time.perf_counter() - t0) * 1000
         pool.dispatch(msg.frame_id, merged, camera.K, dataclasses.asdict(config.fine), config.seed, 1,
                       {**plan.timings_ms, "coarse": coarse_ms, "merge": ms}, stamp(plan.stamps, "merge", start),

@@ -33,8 +33,7 @@ import zenoh
 from common.wire.access import login
 from common.detect.camera import Camera
 from common.detect.config import DetectorConfig
-from common.wire.messages import (ClusterData, FrameDropped, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode,
-                             encode)
+from common.wire.messages import FrameDropped, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode, encode
 from common.detect.scheduler import assign_clusters
 from common.wire.topics import Topics
 from stages.shared_memory import DEFAULT_MODE, SharedMemory, configure as configure_shared_memory
@@ -519,16 +518,14 @@ class WorkerPool:
         if clusters and not workers:
             raise RuntimeError(f"frame {frame_id}: no live {self.pass_name} worker")
         assignment = assign_clusters([c.size for c in clusters], workers) if clusters else {}
-        plan = Plan(frame_id, self.pass_name, [c.id for c in clusters], [c.size for c in clusters],
+        plan = Plan(frame_id, self.pass_name, [c.id for c in clusters],
                     {w: [clusters[i].id for i in idx] for w, idx in assignment.items()}, timings_ms, stamps,
                     sent_at=time.time(), by=by)
         self.node.put(self.node.topics.plan(self.pass_name), plan)
         for worker, idx in assignment.items():
             if idx:
-                data = [ClusterData(clusters[i].id, clusters[i].model, clusters[i].idx, clusters[i].xy,
-                                    clusters[i].xyz) for i in idx]
-                self._send(Work(frame_id, self.pass_name, pass_index, worker, K, ransac, seed, data, stamps,
-                                self.deadline_s))
+                self._send(Work(frame_id, self.pass_name, pass_index, worker, K, ransac, seed,
+                                [clusters[i] for i in idx], stamps, self.deadline_s))
 
 
 def die_with_parent() -> None:
@@ -647,11 +644,4 @@ class PassCollector:
     @staticmethod
     def hypotheses(state: dict) -> list:
         """The pass's hypotheses in cluster order, as the in-process pipeline lists them."""
-        from common.detect.pose import Hypothesis
-        return [Hypothesis(h.model, h.rvec, h.tvec, h.support, h.score)
-                for cid in state["plan"].cluster_ids for h in state["results"][cid]]
-
-
-def matches_from(msg):
-    from common.detect.matching import Matches
-    return Matches(msg.query, msg.row, msg.model, msg.xy, msg.xyz)
+        return [h for cid in state["plan"].cluster_ids for h in state["results"][cid]]

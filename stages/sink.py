@@ -13,7 +13,6 @@ import sys
 import time
 
 from common.wire.messages import Detections, EndOfStream, FrameDropped, SinkProgress
-from common.detect.pipeline import Detection
 from stages.node import HeldResults, Node, NodeSpec, log, stage_main
 
 
@@ -53,9 +52,8 @@ def run(spec: NodeSpec) -> None:
         while state["next"] in ready:
             out = ready.pop(state["next"])
             if isinstance(out, Detections):
-                objects = [Detection(o.model, o.rvec, o.tvec, o.score, o.inliers) for o in out.objects]
                 latency = (time.time() - out.stamps["source"][0]) * 1000 if "source" in out.stamps else 0.0
-                print(format_result(out.name, objects, out.timings_ms, latency, as_json, out.by), flush=True)
+                print(format_result(out.name, out.objects, out.timings_ms, latency, as_json, out.by), flush=True)
             else:
                 named = f" ({out.name})" if out.name else ""
                 log(spec.node, f"frame {out.frame_id}{named} dropped by {out.stage}: {out.reason}")

@@ -44,8 +44,10 @@ def mcap_frames(path: str):
         for rec in RecordingReader(path):
             if rec.encoding == MSGPACK and rec.schema == "moped/Frame":
                 yield decode(rec.data, rec.topic, Frame)
-    except (RecordingError, MessageError) as exc:
+    except RecordingError as exc:
         raise SourceError(f"--source mcap: {exc}") from None
+    except MessageError as exc:
+        raise SourceError(f"--source mcap: recording {path}: {exc}") from None
 
 
 def check_source(spec: str) -> None:

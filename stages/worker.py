@@ -10,9 +10,8 @@ import time
 
 import numpy as np
 
-from common.detect.clustering import Cluster
 from common.detect.config import ConfigError, RansacConfig
-from common.wire.messages import HypothesisData, Hypotheses, Work, stamp
+from common.wire.messages import Hypotheses, Work, stamp
 from common.detect.pose import DeadlineExceeded, estimate_cluster_poses
 from stages.node import Node, NodeSpec, log, stage_main
 
@@ -52,7 +51,6 @@ def run(spec: NodeSpec) -> None:
 
     def on_work(topic: str, work: Work) -> None:
         start = time.time()
-        t0 = time.perf_counter()
         try:
             config = check_work(work)
         except ValueError as exc:
@@ -62,18 +60,15 @@ def run(spec: NodeSpec) -> None:
         results = []
         try:
             for c in work.clusters:
-                hyps = estimate_cluster_poses(Cluster(c.id, c.model, c.idx, c.xy, c.xyz), work.K, config,
-                                              work.seed, work.pass_index, stop_at)
-                results.append([HypothesisData(h.model, h.rvec, h.tvec, h.support) for h in hyps])
+                results.append(estimate_cluster_poses(c, work.K, config, work.seed, work.pass_index, stop_at))
                 if time.monotonic() > stop_at and len(results) < len(work.clusters):
                     raise DeadlineExceeded(f"{len(results)} of {len(work.clusters)} clusters done")
         except DeadlineExceeded as exc:
             log(spec.node, f"frame {work.frame_id}: gave its {work.pass_name} work up at the {work.deadline_s:g} s "
                            f"deadline ({exc}); the scheduler has reassigned it")
             return
-        ms = (time.perf_counter() - t0) * 1000
         node.put(node.topics.hypotheses(work.pass_name),
-                 Hypotheses(work.frame_id, work.pass_name, worker, [c.id for c in work.clusters], results, ms,
+                 Hypotheses(work.frame_id, work.pass_name, worker, [c.id for c in work.clusters], results,
                             stamp(work.stamps, f"{work.pass_name}:{worker}", start)))
 
     for pass_name in passes:  # announce only once subscribed, so no work is sent before we listen

@@ -30,8 +30,13 @@ import zenoh
 
 from bench.bench_soak import graph_processes
 from common.detect.camera import Camera
-from common.wire.messages import (ClusterData, DetectionData, Detections, EndOfStream, FeaturesMsg, Frame, FrameDropped,
-                             HypothesisData, Hypotheses, MatchesMsg, MessageError, Plan, Work, decode, encode)
+from common.detect.clustering import Cluster
+from common.detect.features import Features
+from common.detect.matching import Matches
+from common.detect.pipeline import Detection
+from common.detect.pose import Hypothesis
+from common.wire.messages import (Detections, EndOfStream, FeaturesMsg, Frame, FrameDropped, Hypotheses, MatchesMsg,
+                             MessageError, Plan, SCHEMA_VERSION, Work, decode, encode)
 from common.models.database import load_database, read_model, ModelError
 from common.wire.topics import Topics
 from launcher.cli import main
@@ -47,15 +52,15 @@ _A = rng.random((4, 2), dtype=np.float32)
 SAMPLES = {
     "frames": Frame(900, "x.png", "png", b"\x89PNG\r\n\x1a\n" + bytes(40)),
     "input": Frame(900, "x.png", "png", b"\x89PNG\r\n\x1a\n" + bytes(40)),
-    "features": FeaturesMsg(900, "x.png", _A, np.zeros((4, 128), np.uint8)),
-    "matches": MatchesMsg(900, "x.png", np.arange(4, dtype=np.int32), np.arange(4, dtype=np.int64),
-                          np.zeros(4, np.int32), _A, rng.random((4, 3), dtype=np.float32)),
-    "plan": Plan(900, "coarse", [0], [4], {"coarse.0": [0]}),
+    "features": FeaturesMsg(900, "x.png", Features(_A, np.zeros((4, 128), np.uint8))),
+    "matches": MatchesMsg(900, "x.png", Matches(np.arange(4, dtype=np.int32), np.arange(4, dtype=np.int64),
+                                                np.zeros(4, np.int32), _A, rng.random((4, 3), dtype=np.float32))),
+    "plan": Plan(900, "coarse", [0], {"coarse.0": [0]}),
     "work": Work(900, "coarse", 0, "coarse.0", np.eye(3), {"iterations": 10}, 0,
-                 [ClusterData(0, 0, np.arange(4, dtype=np.int64), _A, rng.random((4, 3), dtype=np.float32))]),
-    "hypotheses": Hypotheses(900, "coarse", "coarse.0", [0], [[HypothesisData(0, np.zeros(3), np.ones(3),
-                                                                              np.arange(4, dtype=np.int64))]]),
-    "detections": Detections(900, "x.png", [DetectionData("card11", np.zeros(3), np.ones(3), 1.0, 9)]),
+                 [Cluster(0, 0, np.arange(4, dtype=np.int64), _A, rng.random((4, 3), dtype=np.float32))]),
+    "hypotheses": Hypotheses(900, "coarse", "coarse.0", [0], [[Hypothesis(0, np.zeros(3), np.ones(3),
+                                                                          np.arange(4, dtype=np.int64))]]),
+    "detections": Detections(900, "x.png", [Detection("card11", np.zeros(3), np.ones(3), 1.0, 9)]),
     "control": FrameDropped(900, "x.png", "test", "a sample"),
     "end": EndOfStream(900),
 }
@@ -94,7 +99,7 @@ def faults_for(topic: str) -> list[tuple[str, bytes]]:
     """(what, payload): truncated msgpack, random bytes, a well-formed message of an unknown schema version."""
     good = encode(sample_for(topic))
     body = msgpack.unpackb(good)
-    body["v"] = 2
+    body["v"] = SCHEMA_VERSION + 1
     return [("truncated msgpack", good[:len(good) // 2]), ("random bytes", rng.bytes(48)),
             ("unknown schema version", msgpack.packb(body, use_bin_type=True))]
 
@@ -233,7 +238,7 @@ def test_garbage_on_every_topic_and_bad_frames_give_one_line_each_and_the_graph_
             text = str(info.value)
             assert text.startswith(f"topic {topic}: ") and "\n" not in text
             if what == "unknown schema version":
-                assert "schema version 2, this build reads 1" in text
+                assert f"schema version {SCHEMA_VERSION + 1}, this build reads {SCHEMA_VERSION}" in text
             for process in readers[topic] or []:
                 expected[(process, f"dropped a message: {text}")] += 1
             if readers[topic] is None:

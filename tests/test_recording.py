@@ -16,15 +16,18 @@ from collections import Counter
 from pathlib import Path
 
 import cv2
+import msgpack
 import numpy as np
 import pytest
+import zenoh
 from mcap.reader import NonSeekingReader, make_reader
 
-from common.wire.messages import Detections, decode
-from common.detect.pipeline import Detection
+from common.wire.messages import SCHEMA_VERSION, Detections, decode
 from common.recording.mcap_file import MSGPACK, RecordingReader, message_schema, trace_info
 from launcher.cli import main
 from launcher.demo import ensure_demo
+from launcher.graph import free_endpoint
+from stages.node import session_config
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
 from test_graph import Launch
 
@@ -43,7 +46,7 @@ def recorded(path, schema: str) -> list:
 
 
 def detection_json(msg: Detections) -> list[dict]:
-    return [Detection(o.model, o.rvec, o.tvec, o.score, o.inliers).to_json() for o in msg.objects]
+    return [o.to_json() for o in msg.objects]
 
 
 def objects(results) -> list:
@@ -231,28 +234,36 @@ def recorded_metadata(path) -> dict:
     return reader.metadata["moped"]
 
 
-def test_an_older_recording_with_json_views_stays_readable(tmp_path, capsys):
-    """A recording of an earlier build (Foxglove views as JSON with Foxglove's JSON schemas): trace info says
-    so, and its frames still drive a graph to the recorded detections."""
-    from mcap.writer import Writer
-    old = tmp_path / "old.mcap"
-    with open(SAMPLE, "rb") as f, open(old, "wb") as out:
-        writer = Writer(out)
-        writer.start()
-        image_schema = writer.register_schema("foxglove.CompressedImage", "jsonschema",
-                                              json.dumps({"title": "foxglove.CompressedImage",
-                                                          "type": "object"}).encode())
-        image_channel = writer.register_channel("/moped/image", "json", image_schema)
-        channels: dict = {}
+def copy_dataflow_messages(writer, change=lambda data: data):
+    """Write the sample recording's dataflow messages (msgpack) into ``writer``, each's bytes ``change``d;
+    yield each (schema name, mcap message) as it is written."""
+    channels: dict = {}
+    with open(SAMPLE, "rb") as f:
         for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
             if channel.message_encoding != MSGPACK:
                 continue
             if channel.topic not in channels:
                 sid = writer.register_schema(schema.name, schema.encoding, schema.data)
                 channels[channel.topic] = writer.register_channel(channel.topic, MSGPACK, sid)
-            writer.add_message(channels[channel.topic], message.log_time, message.data, message.publish_time)
-            msg = decode(message.data)
-            if schema.name == "moped/Frame":
+            writer.add_message(channels[channel.topic], message.log_time, change(message.data), message.publish_time)
+            yield schema.name, message
+
+
+def test_an_older_recording_with_json_views_stays_readable(tmp_path, capsys):
+    """A recording of an earlier build (Foxglove views as JSON with Foxglove's JSON schemas): trace info says
+    so, and its frames still drive a graph to the recorded detections."""
+    from mcap.writer import Writer
+    old = tmp_path / "old.mcap"
+    with open(old, "wb") as out:
+        writer = Writer(out)
+        writer.start()
+        image_schema = writer.register_schema("foxglove.CompressedImage", "jsonschema",
+                                              json.dumps({"title": "foxglove.CompressedImage",
+                                                          "type": "object"}).encode())
+        image_channel = writer.register_channel("/moped/image", "json", image_schema)
+        for schema_name, message in copy_dataflow_messages(writer):
+            if schema_name == "moped/Frame":
+                msg = decode(message.data)
                 t = round(msg.stamps["source"][0] * 1e9)
                 body = {"timestamp": {"sec": t // 10**9, "nsec": t % 10**9}, "frame_id": "camera",
                         "data": base64.b64encode(msg.data).decode(), "format": msg.encoding}
@@ -267,6 +278,39 @@ def test_an_older_recording_with_json_views_stays_readable(tmp_path, capsys):
     results = Launch("--source", f"mcap:{old}", "--models", demo.models, *DEMO_CAMERA).results()
     assert objects(results) == [detection_json(d) for d in sorted(recorded(SAMPLE, "moped/Detections"),
                                                                   key=lambda d: d.frame_id)]
+
+
+def test_a_recording_of_the_previous_schema_version_is_refused_in_one_line(tmp_path, capsys):
+    """A recording whose messages are of schema version 1 (an older build's): ``--source mcap:`` and
+    ``moped replay`` refuse it in one line naming the file, the topic and the versions; replay sends nothing."""
+    from mcap.writer import Writer
+    old = tmp_path / "v1.mcap"
+
+    def version_1(data: bytes) -> bytes:
+        return msgpack.packb({**msgpack.unpackb(data), "v": SCHEMA_VERSION - 1}, use_bin_type=True)
+
+    with open(old, "wb") as out:
+        writer = Writer(out)
+        writer.start()
+        for _ in copy_dataflow_messages(writer, version_1):
+            pass
+        writer.finish()
+    said = f"recording {old}: topic moped/frames/extraction: moped/Frame schema version 1, this build reads 2"
+    with pytest.raises(SystemExit) as exc:
+        main(["launch", "--listen", "tcp/127.0.0.1:0", "--source", f"mcap:{old}", "--models", "x", *DEMO_CAMERA])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err == f"moped: error: --source mcap: {said}\n"
+    endpoint = free_endpoint("tcp/127.0.0.1:0")
+    router = zenoh.open(session_config("router", listen=[endpoint]))
+    try:
+        received = []
+        subscriber = router.declare_subscriber("moped/**", received.append)
+        done = moped("replay", old, "--connect", endpoint)
+        subscriber.undeclare()
+    finally:
+        router.close()
+    assert done.returncode == 2 and done.stderr.strip().splitlines()[-1] == f"moped: error: {said}", done.stderr
+    assert received == []
 
 
 def test_bad_input_gets_one_line_naming_it(tmp_path, capsys):

@@ -23,7 +23,10 @@ import cv2
 import numpy as np
 import zenoh
 
-from common.wire.messages import (ClusterData, DetectionData, Detections, EndOfStream, Frame, MatchesMsg, Work, encode)
+from common.detect.clustering import Cluster
+from common.detect.matching import Matches
+from common.detect.pipeline import Detection
+from common.wire.messages import Detections, EndOfStream, Frame, MatchesMsg, Work, encode
 from launcher.demo import ensure_demo
 from launcher.graph import free_endpoint
 from stages.node import Inbox, graph_info, session_config
@@ -129,7 +132,7 @@ def test_a_result_and_a_token_of_another_run_are_ignored_and_only_this_runs_fram
     try:
         # What an orphan of graph A does once it reconnects: its token, then its old result for frame 0.
         stale_token = session.liveliness().declare_token("moped/alive/a0a0a0a0a0a0a0a0/extraction")
-        stale = Detections(0, "STALE-FRAME-FROM-GRAPH-A", [DetectionData("card11", np.zeros(3), np.ones(3), 9.0, 99)])
+        stale = Detections(0, "STALE-FRAME-FROM-GRAPH-A", [Detection("card11", np.zeros(3), np.ones(3), 9.0, 99)])
         put(session, "moped/detections", stale, "a0a0a0a0a0a0a0a0", graph.database_hash)
         send_frames(session, graph, images)
         results = launch.results()
@@ -204,8 +207,8 @@ def test_forged_work_is_refused_or_given_up_at_its_deadline_and_every_frame_comp
     session, graph = client(endpoint)
     rng = np.random.default_rng(1)
     K = np.array([[700.0, 0, 320], [0, 700, 240], [0, 0, 1]])
-    clusters = [ClusterData(i, 0, np.arange(400), rng.uniform(0, 640, (400, 2)).astype(np.float32),
-                            rng.uniform(-0.1, 0.1, (400, 3)).astype(np.float32)) for i in range(3000)]
+    clusters = [Cluster(i, 0, np.arange(400), rng.uniform(0, 640, (400, 2)).astype(np.float32),
+                        rng.uniform(-0.1, 0.1, (400, 3)).astype(np.float32)) for i in range(3000)]
     try:
         for worker in ("coarse.0", "coarse.1"):
             absurd = Work(10**6, "coarse", 0, worker, K, {"iterations": 10**9, "confidence": 1 - 1e-12}, 0,
@@ -236,8 +239,9 @@ def test_forged_matches_and_far_future_detections_leave_memory_bounded_and_resul
         # 15,000 matches of one model, one per 50 px cell: mean shift's seeds x matches, held in blocks.
         xy = np.stack(np.meshgrid(np.arange(125) * 50.0, np.arange(120) * 50.0), -1).reshape(-1, 2)[:15000]
         n = len(xy)
-        spread = MatchesMsg(10**6, "spread", np.arange(n, dtype=np.int32), np.arange(n, dtype=np.int64),
-                            np.zeros(n, np.int32), xy.astype(np.float32), np.zeros((n, 3), np.float32))
+        spread = MatchesMsg(10**6, "spread", Matches(np.arange(n, dtype=np.int32), np.arange(n, dtype=np.int64),
+                                                     np.zeros(n, np.int32), xy.astype(np.float32),
+                                                     np.zeros((n, 3), np.float32)))
         planned = []
         session.declare_subscriber("moped/plan/coarse", lambda sample: planned.append(sample))
         put(session, "moped/matches", spread, graph.run_id, graph.database_hash)

@@ -19,6 +19,7 @@ import dataclasses
 import json
 import sys
 import time
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,8 +31,7 @@ from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from common.recording import foxglove
 from common.detect.camera import Camera
-from common.wire.messages import (_DTYPES, _NESTED, MESSAGE_TYPES, Hypotheses, MessageError, Plan,
-                       decode)
+from common.wire.messages import _DTYPES, MESSAGE_TYPES, SCHEMA_VERSION, MessageError, Plan, decode, fields
 
 MSGPACK, RAW, JSON = "msgpack", "application/octet-stream", "json"
 REPLAYABLE = (MSGPACK, RAW)
@@ -47,36 +47,36 @@ class RecordingError(ValueError):
 
 
 _BYTES = {"description": "bytes (msgpack bin)"}
-_PLAIN = {"int": {"type": "integer"}, "float": {"type": "number"}, "str": {"type": "string"}, "bytes": _BYTES,
-          "list": {"type": "array"}, "dict": {"type": "object"}}
+_PLAIN = {int: {"type": "integer"}, float: {"type": "number"}, str: {"type": "string"}, bytes: _BYTES,
+          list: {"type": "array"}, dict: {"type": "object"}}
 _ARRAY = {"type": "object", "description": "numpy array: raw little-endian bytes of dtype and shape",
           "properties": {"dtype": {"enum": sorted(_DTYPES)},
                          "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}}, "data": _BYTES},
-          "required": ["dtype", "shape", "data"]}
+          "required": ["dtype", "shape", "data"], "additionalProperties": False}
 
 
-def _fields_schema(cls: type) -> dict:
-    props, required = {}, []
-    for f in dataclasses.fields(cls):
-        nested = _NESTED.get((cls.__name__, f.name))
-        if f.type == "np.ndarray":
-            props[f.name] = _ARRAY
-        elif nested is not None:
-            item = _fields_schema(nested)
-            props[f.name] = {"type": "array", "items": {"type": "array", "items": item} if cls is Hypotheses else item}
-        else:
-            props[f.name] = _PLAIN.get(f.type, {})  # {}: any value (UserData's)
-        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            required.append(f.name)
-    return {"title": cls.__name__, "type": "object", "properties": props, "required": required}
+def _type_schema(tp) -> dict:
+    """JSON-schema description of a field of type ``tp``, as common.wire.messages decodes it."""
+    if tp is np.ndarray:
+        return _ARRAY
+    if dataclasses.is_dataclass(tp):
+        known = fields(tp)
+        return {"title": tp.__name__, "type": "object", "properties": {n: _type_schema(t) for n, t, _ in known},
+                "required": [n for n, _, required in known if required], "additionalProperties": False}
+    origin, args = typing.get_origin(tp) or tp, typing.get_args(tp)
+    if origin is list and args:
+        return {"type": "array", "items": _type_schema(args[0])}
+    if origin is dict and args:
+        return {"type": "object", "additionalProperties": _type_schema(args[1])}
+    return _PLAIN.get(origin, {})  # {}: any value (UserData's)
 
 
 def message_schema(cls: type) -> dict:
     """JSON-schema description of a message type's msgpack map (see common.wire.messages)."""
-    out = _fields_schema(cls)
+    out = _type_schema(cls)
     out["title"] = f"moped/{cls.__name__}"
     out["description"] = (cls.__doc__ or cls.__name__).strip().splitlines()[0]
-    out["properties"] = {"schema": {"const": out["title"]}, "v": {"type": "integer"}, "run": {"type": "string"},
+    out["properties"] = {"schema": {"const": out["title"]}, "v": {"const": SCHEMA_VERSION}, "run": {"type": "string"},
                          "db": {"type": "string"}, **out["properties"]}
     out["required"] = ["schema", "v", "run", "db", *out["required"]]
     return out

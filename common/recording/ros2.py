@@ -161,7 +161,7 @@ def quaternion(rvec) -> np.ndarray:
 
 
 def transforms(objects: list, stamp_ns: int):
-    """TFMessage: ``camera`` -> ``MODEL#i`` for each object (a DetectionData: model, rvec, tvec)."""
+    """TFMessage: ``camera`` -> ``MODEL#i`` for each object (a Detection: model, rvec, tvec)."""
     tf = [_t("geometry_msgs/msg/TransformStamped")(
         header=header(stamp_ns), child_frame_id=object_frame(i, o.model),
         transform=_t("geometry_msgs/msg/Transform")(translation=_vector(o.tvec),
@@ -176,7 +176,7 @@ def model_boxes(models) -> dict[str, np.ndarray]:
 
 
 def detections(objects: list, boxes: dict[str, np.ndarray], stamp_ns: int):
-    """Detection3DArray of a frame's objects (DetectionData); ``boxes`` gives each model's box."""
+    """Detection3DArray of a frame's objects (Detection); ``boxes`` gives each model's box."""
     out = []
     for i, o in enumerate(objects):
         q = quaternion(o.rvec)

@@ -1,13 +1,17 @@
 """Every message of the dataflow, with its msgpack encoding (schema version ``SCHEMA_VERSION``).
 
-A message is a dataclass; on the wire it is a msgpack map ``{"schema": "moped/<Type>", "v": 1, "run": RUN,
+A message is a dataclass; on the wire it is a msgpack map ``{"schema": "moped/<Type>", "v": 2, "run": RUN,
 "db": HASH, ...fields}``: ``run`` is the graph's run id (a random token per launch) and ``db`` its model
 database's content hash, so that a stage drops what another graph (an orphaned process, a stale worker) or
 another database sent (``decode(..., run=, database=)``).
+The steps' own dataclasses travel as they are, nested maps of their fields (``FeaturesMsg.features`` is
+common.detect's ``Features``; ``Matches``, ``Cluster``, ``Hypothesis`` and ``Detection`` likewise): one set of
+types in the process and between processes, encoded here, so that the steps import no msgpack.
 numpy arrays travel as ``{"dtype", "shape", "data"}`` with raw little-endian bytes (descriptors as uint8,
 points as float32, poses as float64: decoding gives back bit-identical arrays); images as JPEG/PNG bytes or
-raw pixels with shape and dtype. No pickle: only maps, lists, numbers, strings and bytes are decoded, and
-``decode`` raises ``MessageError`` with one line naming the topic and the fault for anything else.
+raw pixels with shape and dtype. No pickle: decoding follows each field's annotation, and ``decode`` raises
+``MessageError`` with one line naming the topic, the field and the fault for anything else: an unknown or
+missing field, a value of the wrong type, an array that does not fill its shape.
 Every message carries its ``frame_id`` and ``stamps``: per stage, the wall-clock times it took the frame
 in and sent it on; the messages that carry a frame down the pipeline also carry ``by``: per stage, the id of
 the process that ran it (a list of worker ids for a RANSAC/LM pass).
@@ -15,16 +19,23 @@ the process that ran it (a list of worker ids for a RANSAC/LM pass).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
 import numpy as np
 
+from common.detect.clustering import Cluster
 from common.detect.config import MAX_MESSAGE_BYTES
+from common.detect.features import Features
+from common.detect.matching import Matches
+from common.detect.pipeline import Detection
+from common.detect.pose import Hypothesis
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the steps' dataclasses nested as they are; Plan.sizes, Hypotheses.compute_ms gone
 _DTYPES = {"uint8", "int32", "int64", "float32", "float64"}
 
 
@@ -46,7 +57,7 @@ class Frame:
     name: str
     encoding: str
     data: bytes
-    shape: list = field(default_factory=list)
+    shape: list = field(default_factory=list)  # checked by extraction, which reports a bad one dropped by name
     dtype: str = "uint8"
     stamps: dict = field(default_factory=dict)
     matcher: str = ""
@@ -54,51 +65,37 @@ class Frame:
 
 @dataclass
 class FeaturesMsg:
+    """A frame's features, on their way to the matching process the frame names."""
     frame_id: int
     name: str
-    xy: np.ndarray
-    descriptors: np.ndarray
-    timings_ms: dict = field(default_factory=dict)
+    features: Features
+    timings_ms: dict[str, float] = field(default_factory=dict)
     stamps: dict = field(default_factory=dict)
     by: dict = field(default_factory=dict)  # stage -> the process (or, for a worker pass, the list) that ran it
 
 
 @dataclass
 class MatchesMsg:
+    """A frame's correspondences with the model database."""
     frame_id: int
     name: str
-    query: np.ndarray
-    row: np.ndarray
-    model: np.ndarray
-    xy: np.ndarray
-    xyz: np.ndarray
-    timings_ms: dict = field(default_factory=dict)
+    matches: Matches
+    timings_ms: dict[str, float] = field(default_factory=dict)
     stamps: dict = field(default_factory=dict)
     by: dict = field(default_factory=dict)  # stage -> the process (or, for a worker pass, the list) that ran it
 
 
 @dataclass
 class Plan:
-    """What one pass of pose estimation waits for: the frame's cluster ids and sizes, and who got which."""
+    """What one pass of pose estimation waits for: the frame's cluster ids, and which worker got which."""
     frame_id: int
     pass_name: str
-    cluster_ids: list
-    sizes: list
-    assignment: dict
-    timings_ms: dict = field(default_factory=dict)
+    cluster_ids: list[int]
+    assignment: dict[str, list[int]]
+    timings_ms: dict[str, float] = field(default_factory=dict)
     stamps: dict = field(default_factory=dict)
     sent_at: float = 0.0
     by: dict = field(default_factory=dict)  # stage -> the process (or, for a worker pass, the list) that ran it
-
-
-@dataclass
-class ClusterData:
-    """One cluster on the wire (see common.detect.clustering.Cluster)."""
-    id: int
-    model: int
-    idx: np.ndarray
-    xy: np.ndarray
-    xyz: np.ndarray
 
 
 @dataclass
@@ -112,18 +109,9 @@ class Work:
     K: np.ndarray
     ransac: dict
     seed: int
-    clusters: list  # of ClusterData
+    clusters: list[Cluster]
     stamps: dict = field(default_factory=dict)
     deadline_s: float = 10.0  # the pass's deadline: the worker gives the work up after it (it is reassigned)
-
-
-@dataclass
-class HypothesisData:
-    model: int
-    rvec: np.ndarray
-    tvec: np.ndarray
-    support: np.ndarray
-    score: float = 0.0
 
 
 @dataclass
@@ -133,27 +121,17 @@ class Hypotheses:
     frame_id: int
     pass_name: str
     worker: str
-    cluster_ids: list
-    results: list  # of lists of HypothesisData
-    compute_ms: float = 0.0
+    cluster_ids: list[int]
+    results: list[list[Hypothesis]]
     stamps: dict = field(default_factory=dict)
-
-
-@dataclass
-class DetectionData:
-    model: str
-    rvec: np.ndarray
-    tvec: np.ndarray
-    score: float
-    inliers: int
 
 
 @dataclass
 class Detections:
     frame_id: int
     name: str
-    objects: list  # of DetectionData
-    timings_ms: dict = field(default_factory=dict)
+    objects: list[Detection]
+    timings_ms: dict[str, float] = field(default_factory=dict)
     stamps: dict = field(default_factory=dict)
     by: dict = field(default_factory=dict)  # stage -> the process (or, for a worker pass, the list) that ran it
 
@@ -164,7 +142,7 @@ class EndOfStream:
     ``token`` is the secret the launcher gave its source and sink, so that the sink knows the end is the
     source's (empty from an external source)."""
     frames: int
-    dropped: list = field(default_factory=list)
+    dropped: list[int] = field(default_factory=list)
     frame_id: int = -1
     stamps: dict = field(default_factory=dict)
     token: str = ""
@@ -228,22 +206,27 @@ class UserData:
     stamps: dict = field(default_factory=dict)
 
 
-MESSAGE_TYPES = {cls.__name__: cls for cls in (Frame, FeaturesMsg, MatchesMsg, Plan, ClusterData, Work,
-                                               HypothesisData, Hypotheses, DetectionData, Detections,
+MESSAGE_TYPES = {cls.__name__: cls for cls in (Frame, FeaturesMsg, MatchesMsg, Plan, Work, Hypotheses, Detections,
                                                EndOfStream, FrameDropped, StageRestarted, SinkProgress,
                                                GraphInfo, UserData)}
-_NESTED = {("Work", "clusters"): ClusterData, ("Hypotheses", "results"): HypothesisData,
-           ("Detections", "objects"): DetectionData}
+
+
+@functools.cache
+def fields(cls: type) -> tuple[tuple[str, Any, bool], ...]:
+    """(name, type, required) of each field of a message or nested dataclass, its annotation resolved."""
+    hints = typing.get_type_hints(cls)
+    return tuple((f.name, hints[f.name], f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+                 for f in dataclasses.fields(cls))
 
 
 def _to_wire(value: Any) -> Any:
     if isinstance(value, np.ndarray):
-        a = np.ascontiguousarray(value)
-        if a.dtype.name not in _DTYPES:
-            raise TypeError(f"arrays of {a.dtype} are not part of the schema")
-        return {"dtype": a.dtype.name, "shape": list(a.shape), "data": a.astype(a.dtype.newbyteorder("<")).tobytes()}
+        if value.dtype.name not in _DTYPES:
+            raise TypeError(f"arrays of {value.dtype} are not part of the schema")
+        a = np.ascontiguousarray(value, dtype=value.dtype.newbyteorder("<"))  # no copy when it already is
+        return {"dtype": a.dtype.name, "shape": list(a.shape), "data": memoryview(a)}  # msgpack packs its bytes
     if dataclasses.is_dataclass(value):
-        return {f.name: _to_wire(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        return {name: _to_wire(getattr(value, name)) for name, _, _ in fields(type(value))}
     if isinstance(value, (list, tuple)):
         return [_to_wire(v) for v in value]
     if isinstance(value, dict):
@@ -255,8 +238,11 @@ def _to_wire(value: Any) -> Any:
 
 def encode(message: Any, run: str = "", database: str = "") -> bytes:
     """msgpack bytes of a message dataclass, stamped with the graph's ``run`` id and ``database`` hash."""
+    name = type(message).__name__
+    if MESSAGE_TYPES.get(name) is not type(message):
+        raise TypeError(f"{name} is not a message of the graph (common.wire.messages.MESSAGE_TYPES)")
     body = _to_wire(message)
-    body["schema"] = f"moped/{type(message).__name__}"
+    body["schema"] = f"moped/{name}"
     body["v"] = SCHEMA_VERSION
     body["run"], body["db"] = run, database
     return msgpack.packb(body, use_bin_type=True)
@@ -285,7 +271,7 @@ def restamp(data: bytes, run: str, database: str) -> bytes:
 
 def _array(value: Any, where: str) -> np.ndarray:
     if not isinstance(value, dict) or set(value) != {"dtype", "shape", "data"}:
-        raise ValueError(f"{where}: expected an array")
+        raise ValueError(f"{where}: expected an array (dtype, shape, data), got {type(value).__name__}")
     dtype, shape, data = value["dtype"], value["shape"], value["data"]
     if dtype not in _DTYPES or not isinstance(shape, list) or not isinstance(data, bytes) \
             or not all(isinstance(s, int) and s >= 0 for s in shape):
@@ -296,46 +282,36 @@ def _array(value: Any, where: str) -> np.ndarray:
     return np.frombuffer(data, dtype=dt).astype(np.dtype(dtype)).reshape(shape)
 
 
-def _from_wire(cls: type, body: Any, where: str) -> Any:
-    if not isinstance(body, dict):
-        raise ValueError(f"{where}: expected a map")
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in body:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise ValueError(f"{where}: missing field '{f.name}'")
-            continue
-        value, path = body[f.name], f"{where}.{f.name}"
-        nested = _NESTED.get((cls.__name__, f.name))
-        if f.type == "np.ndarray":
-            value = _array(value, path)
-        elif nested is not None:
-            if not isinstance(value, list):
-                raise ValueError(f"{path}: expected a list")
-            if cls is Hypotheses:
-                value = [[_from_wire(nested, h, path) for h in _list(r, path)] for r in value]
-            else:
-                value = [_from_wire(nested, v, path) for v in value]
-        else:
-            value = _check_plain(value, f.type, path)
-        kwargs[f.name] = value
-    return cls(**kwargs)
+_PLAIN = {int: int, float: (int, float), str: str, bytes: bytes, list: list, dict: dict}
 
 
-def _list(value: Any, where: str) -> list:
-    if not isinstance(value, list):
-        raise ValueError(f"{where}: expected a list")
-    return value
-
-
-_PLAIN = {"int": int, "float": (int, float), "str": str, "bytes": bytes, "list": list, "dict": dict}
-
-
-def _check_plain(value: Any, type_name: str, where: str) -> Any:
-    expected = _PLAIN.get(type_name)
-    if expected is not None and (not isinstance(value, expected) or isinstance(value, bool)):
-        raise ValueError(f"{where}: expected {type_name}, got {type(value).__name__}")
-    return float(value) if type_name == "float" else value
+def _from_wire(tp: Any, value: Any, where: str) -> Any:
+    """``value`` (decoded msgpack) as type ``tp``: a dataclass, an array, ``list[T]``, ``dict[str, T]``, a
+    plain type or Any; ValueError naming ``where`` (the field's path) when it is not one."""
+    if tp is np.ndarray:
+        return _array(value, where)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected a {tp.__name__} map, got {type(value).__name__}")
+        known = fields(tp)
+        unknown = set(value) - {name for name, _, _ in known}
+        if unknown:
+            raise ValueError(f"{where}: unknown field {sorted(unknown, key=str)[0]!r}")
+        missing = [name for name, _, required in known if required and name not in value]
+        if missing:
+            raise ValueError(f"{where}: missing field '{missing[0]}'")
+        return tp(**{name: _from_wire(t, value[name], f"{where}.{name}") for name, t, _ in known if name in value})
+    if tp is Any:
+        return value
+    origin, args = typing.get_origin(tp) or tp, typing.get_args(tp)
+    expected = _PLAIN[origin]
+    if not isinstance(value, expected) or isinstance(value, bool):
+        raise ValueError(f"{where}: expected {getattr(origin, '__name__', origin)}, got {type(value).__name__}")
+    if origin is list and args:
+        return [_from_wire(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is dict and args:
+        return {_from_wire(args[0], k, where): _from_wire(args[1], v, f"{where}[{k!r}]") for k, v in value.items()}
+    return float(value) if tp is float else value
 
 
 def decode(data: bytes, topic: str = "?", expect: type | None = None, run: str | None = None,
@@ -367,6 +343,6 @@ def decode(data: bytes, topic: str = "?", expect: type | None = None, run: str |
         raise MessageError(f"topic {topic}: {cls.__name__} made with another model database "
                            f"({str(sender_db)[:16]!r}, this graph's is {database!r})")
     try:
-        return _from_wire(cls, body, cls.__name__)
+        return _from_wire(cls, body, schema)
     except (ValueError, TypeError) as exc:
         raise MessageError(f"topic {topic}: {exc}") from None
