@@ -28,21 +28,29 @@ bench/results/fullsize.md, fullsize.json, fullsize.png and fullsize_soak.png.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
+import statistics
+import subprocess
 import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+import zenoh
 
 from bench.bench_graph import cpu_seconds_per_frame, dataflow_file
 from bench.bench_soak import memory_flat, passed, plot as plot_soak, report as soak_report, scaled_camera, soak
 from bench.data import EXAMPLE, RESULTS, progress, pyplot
 from common.detect.camera import Camera, load_camera
 from common.models.database import load_database
-from stages.shared_memory import MODES
+from launcher.graph import free_endpoint
+from stages.node import open_client, session_config
+from stages.shared_memory import MODES, SharedMemory
 
 RESOLUTIONS = ((1920, 1080), (4000, 3000))
 WINDOW, EXTRACTORS = 4, 2
@@ -72,12 +80,103 @@ def fullsize_frames(out: Path, width: int, height: int) -> tuple[list[Path], Cam
     return paths, Camera(camera.fx, camera.fy, camera.cx, camera.cy, width=width, height=height)
 
 
+ECHO_KEY = "bench/fullsize/data"
+
+
+def echo(endpoint: str, mode: str) -> None:
+    """A subscriber process (``--echo ENDPOINT MODE``): for each message on ECHO_KEY, one JSON line on stdout
+    with the time it arrived, its SHA-256, the way it came (shared memory or network) and its size; its
+    liveliness token ``bench/fullsize/alive/MODE`` says it is subscribed. Ends when stdin closes."""
+    shm = SharedMemory(mode)
+    session = open_client(endpoint, shared_memory=mode)
+
+    def on_sample(sample):
+        at = time.time()
+        data = shm.received(sample.payload)
+        way = "shared memory" if sample.payload.as_shm() is not None else "network"
+        print(json.dumps([at, hashlib.sha256(data).hexdigest(), way, len(data)]), flush=True)
+    subscriber = session.declare_subscriber(ECHO_KEY, on_sample)
+    token = session.liveliness().declare_token(f"bench/fullsize/alive/{mode}")
+    sys.stdin.read()
+    token.undeclare()
+    subscriber.undeclare()
+    session.close()
+
+
+class Echoes:
+    """A router in this process (``router_mode``), subscriber processes (``echo``) in the modes given, and a
+    publisher of this process (``publisher_mode``): ``send`` publishes one payload and returns each
+    subscriber's line for it."""
+
+    def __init__(self, modes: list[str], router_mode: str = "buffers", publisher_mode: str = "buffers"):
+        self.endpoint = free_endpoint("tcp/127.0.0.1:0")
+        self.router = zenoh.open(session_config("router", listen=[self.endpoint], shared_memory=router_mode))
+        live, seen = threading.Event(), set()
+
+        def on_token(sample):
+            seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
+            if seen >= set(modes):
+                live.set()
+        self._watch = self.router.liveliness().declare_subscriber("bench/fullsize/alive/*", on_token, history=True)
+        self.procs = {m: subprocess.Popen([sys.executable, "-m", "bench.bench_fullsize", "--echo", self.endpoint, m],
+                                          cwd=Path(__file__).resolve().parents[1], stdin=subprocess.PIPE,
+                                          stdout=subprocess.PIPE, text=True) for m in modes}
+        if not live.wait(60):
+            self.close()
+            raise RuntimeError(f"echo subscribers not live within 60 s (saw {sorted(seen)})")
+        self.session = open_client(self.endpoint, shared_memory=publisher_mode)
+        self.shm = SharedMemory(publisher_mode)
+        self.pub = self.session.declare_publisher(ECHO_KEY, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                  reliability=zenoh.Reliability.RELIABLE)
+        time.sleep(0.5)  # the subscribers' declarations reach the publisher
+
+    def send(self, data: bytes) -> dict[str, list]:
+        """Publish ``data``; each subscriber's [seconds from put to arrival, sha256, way, size]."""
+        t0 = time.time()
+        self.pub.put(self.shm.payload(data))
+        lines = {m: json.loads(p.stdout.readline()) for m, p in self.procs.items()}
+        return {m: [at - t0, *rest] for m, (at, *rest) in lines.items()}
+
+    def close(self) -> None:
+        for proc in self.procs.values():
+            proc.stdin.close()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if hasattr(self, "session"):
+            self.session.close()
+        self._watch.undeclare()
+        self.router.close()
+
+
+def transport_ms(sizes: dict[str, int], modes: list[str], repeats: int = 9) -> dict:
+    """Median milliseconds from put to arrival in another process, through a router, of payloads of each
+    size, per mode (router, publisher and subscriber in that mode), and how they came."""
+    out = {}
+    for mode in modes:
+        progress(f"transport alone: {', '.join(sizes)} through a router, shared memory {mode}")
+        echoes = Echoes([mode], mode, mode)
+        try:
+            for label, size in sizes.items():
+                data = os.urandom(size)
+                got = [echoes.send(data)[mode] for _ in range(repeats)]
+                out.setdefault(label, {"bytes": size, "modes": {}})["modes"][mode] = {
+                    "ms": statistics.median(g[0] for g in got) * 1000, "ways": sorted({g[2] for g in got})}
+        finally:
+            echoes.close()
+    return out
+
+
 def objects_by_image(result) -> dict:
     """Each image's objects as the sink printed them (its first result)."""
     return {Path(image).name: r["objects"] for image, r in sorted(result.first_printed.items())}
 
 
-def measure_size(width: int, height: int, modes: list[str], frames: int, warmup: int, tmp: Path) -> dict:
+def measure_size(width: int, height: int, modes: list[str], frames: int, warmup: int, rounds: int, tmp: Path) -> dict:
+    """The CPU bound, then ``rounds`` rounds of one graph run per mode (modes taking turns); a mode's
+    throughput is its rounds' median, its memory and messages those of its last round."""
     folder = tmp / f"{width}x{height}"
     folder.mkdir()
     images, camera = fullsize_frames(folder, width, height)
@@ -86,16 +185,21 @@ def measure_size(width: int, height: int, modes: list[str], frames: int, warmup:
     cpu_s = cpu_seconds_per_frame(db, camera, images)
     cores = os.cpu_count() or 1
     flow = dataflow_file(tmp / "dataflow.yaml", WINDOW, EXTRACTORS)
-    runs = {}
-    for mode in modes:
-        progress(f"{width}x{height}: {frames} raw frames through the graph, shared memory {mode}")
+    runs, each = {}, {mode: [] for mode in modes}
+    for rnd, mode in [(rnd, mode) for rnd in range(rounds) for mode in modes]:
+        progress(f"{width}x{height}, round {rnd + 1}/{rounds}: {frames} raw frames through the graph, "
+                 f"shared memory {mode}")
         load0 = os.getloadavg()[0]
         r = soak(frames, images, camera, EXAMPLE / "models", WINDOW, warmup, sample_every=1, report_every=frames + 1,
                  stall_s=300.0, dataflow=str(flow), raw=True, shared_memory=mode)
+        each[mode].append({"fps": r.steady_fps(warmup), "passed": passed(r), "objects": objects_by_image(r),
+                           "load": [load0, os.getloadavg()[0]]})
         runs[mode] = {
-            "passed": passed(r), "completed": r.completed, "dropped": len(r.dropped), "seconds": r.seconds,
-            "fps": r.steady_fps(warmup), "load": [load0, os.getloadavg()[0]],
-            "objects": objects_by_image(r),
+            "passed": all(e["passed"] for e in each[mode]), "completed": r.completed, "dropped": len(r.dropped),
+            "seconds": r.seconds, "fps": statistics.median(e["fps"] for e in each[mode]),
+            "fps_rounds": [e["fps"] for e in each[mode]], "load": [e["load"] for e in each[mode]],
+            "objects": each[mode][0]["objects"],
+            "identical_rounds": all(e["objects"] == each[mode][0]["objects"] for e in each[mode]),
             "rss_max_kib": {n: max(s[n] for _, s in r.samples if s.get(n)) for n in r.samples[-1][1]},
             "rss_end_kib": r.rss("end"), "peak_kib": r.peak_kib, "shmem_kib": r.shmem_kib, "pss_kib": r.pss_kib,
             "graph_cores": r.cpu["graph_s"] / r.cpu["wall_s"],
@@ -104,10 +208,11 @@ def measure_size(width: int, height: int, modes: list[str], frames: int, warmup:
             "ways": sorted(line.removeprefix("moped[").replace("]: large messages", ":", 1)
                            for line in r.stderr if "]: large messages (" in line),
         }
-        progress(f"  {runs[mode]['fps']:.3f} frames/s, {r.completed} completed, {len(r.dropped)} dropped")
+        progress(f"  {each[mode][-1]['fps']:.3f} frames/s, {r.completed} completed, {len(r.dropped)} dropped")
     first = next(iter(runs.values()))["objects"]
-    return {"width": width, "height": height, "frames": frames, "warmup": warmup, "cpu_s": cpu_s, "cores": cores,
-            "bound": cores / cpu_s, "runs": runs, "identical": all(r["objects"] == first for r in runs.values())}
+    return {"width": width, "height": height, "frames": frames, "warmup": warmup, "rounds": rounds, "cpu_s": cpu_s,
+            "cores": cores, "bound": cores / cpu_s, "runs": runs,
+            "identical": all(r["objects"] == first and r["identical_rounds"] and r["passed"] for r in runs.values())}
 
 
 def soak_real(frames: int) -> tuple[object, str]:
@@ -128,25 +233,33 @@ def mib(kib) -> str:
     return "-" if kib is None else f"{kib / 1024:.0f}"
 
 
-def report(sizes: list[dict], soak_text: str | None) -> str:
+def report(sizes: list[dict], transport: dict, soak_text: str | None) -> str:
     lines = ["# Full-size frames through the graph, zenoh shared memory on and off", "",
              f"{os.cpu_count()} cores; OpenCV {cv2.__version__}; the six real frames resized (16:9) or tiled "
              f"(4:3), sent as raw pixels; {EXTRACTORS} extraction replicas, {WINDOW} frames in flight. Load "
              "averages (1 min) before and after each run: other work shared the machine.", "",
-             "| size | shared memory | frames | frames/s | CPU bound frames/s | of the bound | other work, cores | "
+             "| size | shared memory | frames | frames/s, median (rounds) | CPU bound frames/s | of the bound | other work, cores | "
              "of the bound on the cores left | graph's cores busy | graph CPU-s a frame | load | identical detections |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for z in sizes:
         for mode, r in z["runs"].items():
             left = (z["cores"] - r["other_cores"]) / z["cpu_s"]
             lines.append(f"| {z['width']}x{z['height']} | {mode} | {r['completed']} ({r['dropped']} dropped) | "
-                         f"**{r['fps']:.3f}** | {z['bound']:.3f} ({z['cpu_s']:.2f} CPU-s a frame) | "
+                         f"**{r['fps']:.3f}** ({', '.join(f'{v:.3f}' for v in r['fps_rounds'])}) | "
+                         f"{z['bound']:.3f} ({z['cpu_s']:.2f} CPU-s a frame) | "
                          f"**{r['fps'] / z['bound']:.2f}** | {r['other_cores']:.2f} | {r['fps'] / left:.2f} | "
                          f"{r['graph_cores']:.2f} | {r['graph_cpu_s_per_frame']:.2f} | "
-                         f"{r['load'][0]:.1f}, {r['load'][1]:.1f} | {'yes' if z['identical'] else 'NO'} |")
+                         f"{'; '.join(f'{a:.1f}, {b:.1f}' for a, b in r['load'])} | {'yes' if z['identical'] else 'NO'} |")
     lines += ["", "Other work: the machine's busy CPU time (/proc/stat) less the graph's processes and this "
                   "benchmark's, over the timed frames; the bound on the cores left is (cores - other work) / "
                   "CPU-s a frame."]
+    modes = list(next(iter(transport.values()))["modes"])
+    lines += ["", "The transport alone: median ms from put to arrival in another process through the router "
+                  "(router, publisher and subscriber in the mode), 9 messages each, and how they came:", "",
+              "| payload | MiB | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]
+    for label, t in transport.items():
+        lines.append(f"| {label} | {t['bytes'] / 2**20:.1f} | " + " | ".join(
+            f"{r['ms']:.1f} ({', '.join(r['ways'])})" for r in t["modes"].values()) + " |")
     lines += ["", "Throughput of each mode against `off` (TCP), same size, same run:", ""]
     for z in sizes:
         off = z["runs"].get("off")
@@ -201,17 +314,20 @@ def plot(sizes: list[dict], out: Path) -> None:
     fig.savefig(out, dpi=100)
 
 
-def run(resolutions: list[tuple[int, int]], modes: list[str], frames: int | None, soak_frames: int,
+def run(resolutions: list[tuple[int, int]], modes: list[str], frames: int | None, rounds: int, soak_frames: int,
         out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
+    payloads = {f"{w}x{h} raw frame": w * h * 3 for w, h in resolutions}
+    payloads["features of 10,000 keypoints"] = 10_000 * (128 + 2 * 4)
+    transport = transport_ms(payloads, modes)
     sizes = []
     with tempfile.TemporaryDirectory() as tmp:
         for w, h in resolutions:
             n = frames or (18 if w * h <= 1920 * 1080 else 8)
-            sizes.append(measure_size(w, h, modes, n, max(2, n // 4), Path(tmp)))
+            sizes.append(measure_size(w, h, modes, n, max(2, n // 4), rounds, Path(tmp)))
     soaked, soak_text = soak_real(soak_frames) if soak_frames else (None, None)
-    (out / "fullsize.md").write_text(report(sizes, soak_text))
-    record = {"sizes": sizes}
+    (out / "fullsize.md").write_text(report(sizes, transport, soak_text))
+    record = {"sizes": sizes, "transport_ms": transport}
     if soaked is not None:
         record["soak"] = {"frames": soaked.frames, "completed": soaked.completed, "dropped": soaked.dropped,
                           "passed": passed(soaked), "flat": memory_flat(soaked), "fps": soaked.fps,
@@ -244,7 +360,7 @@ def cmd_fullsize(args) -> int:
     if unknown:
         print(f"moped bench fullsize: --memory-modes: '{unknown[0]}' is not one of {', '.join(MODES)}", file=sys.stderr)
         return 2
-    path = run(resolutions, modes, args.fullsize_frames, args.soak_frames,
+    path = run(resolutions, modes, args.fullsize_frames, max(1, args.fullsize_rounds), args.soak_frames,
                Path(args.out) if getattr(args, "out", None) else RESULTS)
     print(path.read_text())
     return 0
@@ -257,6 +373,8 @@ def add_options(p) -> None:
                    help="fullsize: zenoh shared-memory modes to compare (default buffers,zenoh,off)")
     p.add_argument("--fullsize-frames", type=int, help="fullsize: frames per size and mode (default 18 up to "
                                                        "1920x1080, 8 above)")
+    p.add_argument("--fullsize-rounds", type=int, default=2,
+                   help="fullsize: runs of each mode per size, the modes taking turns (default 2)")
     p.add_argument("--soak-frames", type=int, default=1000,
                    help="fullsize: real 1280x720 frames for the memory run (default 1000; 0: none)")
 
@@ -265,7 +383,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_options(parser)
     parser.add_argument("--out", help="folder for fullsize.md, .json, .png (default bench/results)")
-    return cmd_fullsize(parser.parse_args(argv))
+    parser.add_argument("--echo", nargs=2, metavar=("ENDPOINT", "MODE"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.echo:
+        echo(*args.echo)
+        return 0
+    return cmd_fullsize(args)
 
 
 if __name__ == "__main__":

@@ -226,16 +226,21 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
 
         snapshots = []
 
-        def sample():
-            result.samples.append((len(done), {name: rss_kib(pid) for name, pid in pids.items()}))
+        def mark_warm():
+            """The processes' CPU times once the warm-up's frames have finished (the start of result.cpu)."""
             if not snapshots and len(done) >= result.warmup:
                 snapshots.append(CpuSnapshot.take(proc.pid, {}))
+
+        def sample():
+            result.samples.append((len(done), {name: rss_kib(pid) for name, pid in pids.items()}))
+            mark_warm()
 
         def wait_below(limit: int):
             with cond:
                 last, moved = len(done), time.monotonic()
                 while result.sent - len(done) > limit:
                     cond.wait(0.2)
+                    mark_warm()
                     if len(done) != last:
                         last, moved = len(done), time.monotonic()
                     elif proc.poll() is not None:

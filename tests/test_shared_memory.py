@@ -2,31 +2,19 @@
 session without shared memory, and the graph's results identical in every mode (real processes, zenoh on
 loopback). Correctness only, never time: bench/bench_fullsize.py measures what it buys."""
 import hashlib
-import json
 import os
-import subprocess
-import sys
-import threading
-import time
-from pathlib import Path
 
-import zenoh
-
-from bench.bench_fullsize import objects_by_image
+from bench.bench_fullsize import Echoes, objects_by_image
 from bench.bench_soak import soak, soak_images
 from bench.bench_graph import dataflow_file
 from launcher.demo import ensure_demo
-from launcher.graph import free_endpoint
-from stages.node import session_config
 from stages.shared_memory import MIN_BYTES, POOL_MIN, SharedMemory
 from test_graph import assert_same, in_process
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def test_large_payloads_go_in_buffers_of_the_process_pool_and_the_rest_as_bytes():
-    small, large = b"s" * (MIN_BYTES - 1), os.urandom(MIN_BYTES)
-    shm = SharedMemory("buffers", pool_bytes=4 * MIN_BYTES)
+    small, large = b"s" * (MIN_BYTES - 1), os.urandom(2 * MIN_BYTES)
+    shm = SharedMemory("buffers", pool_bytes=5 * MIN_BYTES)
     assert shm.payload(small) is small
     held = [shm.payload(large) for _ in range(3)]  # the pool holds two; the third finds no room
     assert [type(p).__name__ for p in held] == ["ZShmMut", "ZShmMut", "bytes"]
@@ -42,63 +30,21 @@ def test_large_payloads_go_in_buffers_of_the_process_pool_and_the_rest_as_bytes(
     assert sized.pool_bytes == POOL_MIN
 
 
-SUBSCRIBER = """
-import hashlib, json, sys
-from stages.node import open_client
-from stages.shared_memory import SharedMemory
-shm = SharedMemory(sys.argv[2])
-session = open_client(sys.argv[1], shared_memory=shm.mode)
-def on_sample(sample):
-    data = shm.received(sample.payload)
-    way = "shared memory" if sample.payload.as_shm() is not None else "network"
-    print(json.dumps([hashlib.sha256(data).hexdigest(), way]), flush=True)
-sub = session.declare_subscriber("shm-test/data", on_sample)
-token = session.liveliness().declare_token("shm-test/alive/" + sys.argv[2])
-sys.stdin.read()
-"""
-
-
 def test_a_session_without_shared_memory_gets_the_buffers_over_the_network_with_the_same_bytes():
     """The router (shared memory on) forwards a publisher's buffers to a subscriber process with shared
     memory on as buffers, and to one with it off (as a process on another machine) as bytes over TCP."""
-    endpoint = free_endpoint("tcp/127.0.0.1:0")
-    router = zenoh.open(session_config("router", listen=[endpoint]))
-    subs, lines = {}, {}
+    echoes = Echoes(["buffers", "off"])
     try:
-        alive = threading.Event()
-        seen = set()
-
-        def on_token(sample):
-            seen.add(str(sample.key_expr).rsplit("/", 1)[-1])
-            if seen == {"buffers", "off"}:
-                alive.set()
-        watch = router.liveliness().declare_subscriber("shm-test/alive/*", on_token, history=True)
-        for mode in ("buffers", "off"):
-            subs[mode] = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, mode], cwd=ROOT,
-                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        assert alive.wait(30)
-        publisher = zenoh.open(session_config("client", connect=[endpoint]))
-        shm = SharedMemory("buffers")
-        pub = publisher.declare_publisher("shm-test/data", congestion_control=zenoh.CongestionControl.BLOCK,
-                                          reliability=zenoh.Reliability.RELIABLE)
-        time.sleep(0.5)  # the subscribers' declarations reach the publisher
         payloads = [os.urandom(size) for size in (MIN_BYTES, 1 << 20, 3 << 20, 1 << 20, 6 << 20)]
-        for data in payloads:
-            pub.put(shm.payload(data))
-        assert shm.sent == {"shared memory": len(payloads), "bytes": 0}
-        for mode, proc in subs.items():
-            lines[mode] = [json.loads(proc.stdout.readline()) for _ in payloads]
-        publisher.close()
-        watch.undeclare()
+        got = [echoes.send(data) for data in payloads]
+        assert echoes.shm.sent == {"shared memory": len(payloads), "bytes": 0}
     finally:
-        for proc in subs.values():
-            proc.stdin.close()
-            proc.kill()
-            proc.wait()
-        router.close()
+        echoes.close()
     digests = [hashlib.sha256(p).hexdigest() for p in payloads]
-    assert [d for d, _ in lines["buffers"]] == digests and [d for d, _ in lines["off"]] == digests
-    assert {w for _, w in lines["buffers"]} == {"shared memory"} and {w for _, w in lines["off"]} == {"network"}
+    for mode, way in (("buffers", "shared memory"), ("off", "network")):
+        assert [g[mode][1] for g in got] == digests
+        assert [g[mode][2] for g in got] == [way] * len(payloads)
+        assert [g[mode][3] for g in got] == [len(p) for p in payloads]
 
 
 def test_the_graph_gives_identical_results_with_shared_memory_buffers_zenoh_and_off(tmp_path):
