@@ -29,6 +29,7 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -36,6 +37,9 @@ import numpy as np
 from common.detect.config import INDEX_SEED, MatchingConfig
 from common.detect.features import Features
 from common.models.database import ModelDatabase, cache_dir, normalized_descriptors
+
+if TYPE_CHECKING:
+    import faiss  # for annotations only: the functions import it when they need it
 
 _FLANN_KDTREE = 1
 
