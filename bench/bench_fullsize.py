@@ -31,6 +31,7 @@ import argparse
 import hashlib
 import json
 import os
+import queue
 import statistics
 import subprocess
 import sys
@@ -121,6 +122,10 @@ class Echoes:
         self.procs = {m: subprocess.Popen([sys.executable, "-m", "bench.bench_fullsize", "--echo", self.endpoint, m],
                                           cwd=Path(__file__).resolve().parents[1], stdin=subprocess.PIPE,
                                           stdout=subprocess.PIPE, text=True) for m in modes}
+        self.lines = {m: queue.Queue() for m in modes}
+        for m, proc in self.procs.items():
+            threading.Thread(target=lambda out, q: [q.put(json.loads(line)) for line in out],
+                             args=(proc.stdout, self.lines[m]), daemon=True).start()
         if not live.wait(60):
             self.close()
             raise RuntimeError(f"echo subscribers not live within 60 s (saw {sorted(seen)})")
@@ -130,12 +135,19 @@ class Echoes:
                                                   reliability=zenoh.Reliability.RELIABLE)
         time.sleep(0.5)  # the subscribers' declarations reach the publisher
 
-    def send(self, data: bytes) -> dict[str, list]:
-        """Publish ``data``; each subscriber's [seconds from put to arrival, sha256, way, size]."""
+    def send(self, data: bytes, timeout_s: float = 30.0) -> dict[str, list | None]:
+        """Publish ``data``; each subscriber's [seconds from put to arrival, sha256, way, size], None for
+        one that did not get it within ``timeout_s``."""
         t0 = time.time()
         self.pub.put(self.shm.payload(data))
-        lines = {m: json.loads(p.stdout.readline()) for m, p in self.procs.items()}
-        return {m: [at - t0, *rest] for m, (at, *rest) in lines.items()}
+        out = {}
+        for m, q in self.lines.items():
+            try:
+                at, *rest = q.get(timeout=max(0.0, t0 + timeout_s - time.time()))
+                out[m] = [at - t0, *rest]
+            except queue.Empty:
+                out[m] = None
+        return out
 
     def close(self) -> None:
         for proc in self.procs.values():
@@ -161,9 +173,11 @@ def transport_ms(sizes: dict[str, int], modes: list[str], repeats: int = 9) -> d
         try:
             for label, size in sizes.items():
                 data = os.urandom(size)
-                got = [echoes.send(data)[mode] for _ in range(repeats)]
+                sent = [echoes.send(data)[mode] for _ in range(repeats)]
+                got = [g for g in sent if g is not None]
                 out.setdefault(label, {"bytes": size, "modes": {}})["modes"][mode] = {
-                    "ms": statistics.median(g[0] for g in got) * 1000, "ways": sorted({g[2] for g in got})}
+                    "ms": statistics.median(g[0] for g in got) * 1000 if got else float("nan"),
+                    "ways": sorted({g[2] for g in got}), "lost": len(sent) - len(got)}
         finally:
             echoes.close()
     return out
@@ -229,6 +243,11 @@ def soak_real(frames: int) -> tuple[object, str]:
     return result, text.replace("# Soak: frames through", "## Soak: the real frames through", 1)
 
 
+def transport_cell(r: dict) -> str:
+    lost = f"; {r['lost']} not received in 30 s" if r["lost"] else ""
+    return f"{r['ms']:.1f} ({', '.join(r['ways'])}{lost})"
+
+
 def mib(kib) -> str:
     return "-" if kib is None else f"{kib / 1024:.0f}"
 
@@ -258,8 +277,8 @@ def report(sizes: list[dict], transport: dict, soak_text: str | None) -> str:
                   "(router, publisher and subscriber in the mode), 9 messages each, and how they came:", "",
               "| payload | MiB | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]
     for label, t in transport.items():
-        lines.append(f"| {label} | {t['bytes'] / 2**20:.1f} | " + " | ".join(
-            f"{r['ms']:.1f} ({', '.join(r['ways'])})" for r in t["modes"].values()) + " |")
+        lines.append(f"| {label} | {t['bytes'] / 2**20:.1f} | "
+                     + " | ".join(transport_cell(r) for r in t["modes"].values()) + " |")
     lines += ["", "Throughput of each mode against `off` (TCP), same size, same run:", ""]
     for z in sizes:
         off = z["runs"].get("off")

@@ -292,7 +292,11 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
         while not end.matching_status.matching and time.time() < until:
             time.sleep(0.02)
         end.put(encode(EndOfStream(frames, []), graph.run_id, graph.database_hash))
-        result.exit_code = proc.wait(120)
+        try:
+            result.exit_code = proc.wait(120)
+        except subprocess.TimeoutExpired:  # reported (exit code None: not passed); the finally stops it
+            result.stderr.append(f"bench: the launcher did not exit within 120 s of the end of stream "
+                                 f"({result.printed} of {frames} results printed)")
         reader.join(30)
         err.closed.wait(10)  # the stages' last lines
         for sub in subs:

@@ -5,13 +5,13 @@ The mode is ``zenoh.shared_memory`` of dataflow.yaml (``moped launch --shared-me
 --shared-memory``); every process of the graph opens its session with it (``session_config``):
 
 - ``buffers`` (the default): a process writes each payload of at least ``MIN_BYTES`` into a buffer of a
-  shared-memory pool of its own and publishes the buffer. The pool is one POSIX segment, made at its first
-  such payload and sized for ``POOL_PAYLOADS`` of them (within ``POOL_MIN``..``POOL_MAX``): zenoh maps the
-  whole segment resident in every process that receives from it, the router included, so it is kept to
-  what the process sends (RSS counts those pages in each of them; PSS shares them out). A subscriber on the same machine maps it and copies it once, into its inbox; to
-  one that is not (another machine, a session with shared memory off) zenoh sends the bytes over the
-  network, and the router does the same on each of its links. A payload that finds no room in the pool
-  goes as bytes (zenoh's own pool, or TCP).
+  shared-memory pool of its own and publishes the buffer. A subscriber on the same machine maps it and
+  copies it once, into its inbox; to one that is not (another machine, a session with shared memory off)
+  zenoh sends the bytes over the network, and the router does the same on each of its links. A payload
+  that finds no room in the pool, and every smaller one, goes as bytes (zenoh's own pool is off). The pool is one POSIX segment,
+  made at the first such payload and sized for ``POOL_PAYLOADS`` of it (within ``POOL_MIN``..``POOL_MAX``):
+  zenoh maps a segment whole into every process that receives from it, the router included, so RSS counts
+  its pages in each of them (PSS shares them out), and it is kept to what the process sends.
 - ``zenoh``: zenoh's own: each message over 3 KB is copied into the session's 16 MiB pool when it fits
   (zenoh 1.x ``transport/shared_memory/transport_optimization``), over TCP when it does not.
 - ``off``: no shared memory in the session; the router's ``off`` sends everything through it over TCP.
@@ -43,8 +43,11 @@ def check_mode(mode: str, where: str = "shared_memory") -> str:
 
 
 def configure(conf: zenoh.Config, mode: str) -> None:
-    """Shared memory on (``buffers``, ``zenoh``: zenoh's defaults) or off in a session's configuration."""
+    """Shared memory in a session's configuration: on with zenoh's own pool (``zenoh``: its defaults), on
+    without it (``buffers``: the process's own buffers carry the large messages, the small ones go as
+    bytes), or off."""
     conf.insert_json5("transport/shared_memory/enabled", "false" if check_mode(mode) == "off" else "true")
+    conf.insert_json5("transport/shared_memory/transport_optimization/enabled", "true" if mode == "zenoh" else "false")
 
 
 class SharedMemory:
