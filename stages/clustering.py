@@ -12,17 +12,15 @@ def run(spec: NodeSpec) -> None:
     pool = WorkerPool(node, "coarse")
     node.subscribe(node.topics.matches, MatchesMsg)
     node.announce()
-
-    def on_matches(topic: str, msg: MatchesMsg) -> None:
-        start = time.time()
-        t0 = time.perf_counter()
-        clusters = cluster_matches(msg.matches, config.clustering)
-        ms = (time.perf_counter() - t0) * 1000
-        pool.dispatch(msg.frame_id, clusters, camera.K, dataclasses.asdict(config.coarse), config.seed, 0,
-                      {**msg.timings_ms, "cluster": ms}, stamp(msg.stamps, "cluster", start),
-                      {**msg.by, "clustering": spec.node})
-
-    node.run(on_matches)
+    for topic, msg in node:
+        with node.handling(topic, msg):
+            start = time.time()
+            t0 = time.perf_counter()
+            clusters = cluster_matches(msg.matches, config.clustering)
+            ms = (time.perf_counter() - t0) * 1000
+            pool.dispatch(msg.frame_id, clusters, camera.K, dataclasses.asdict(config.coarse), config.seed, 0,
+                          {**msg.timings_ms, "cluster": ms}, stamp(msg.stamps, "cluster", start),
+                          {**msg.by, "clustering": spec.node})
 
 
 if __name__ == "__main__":

@@ -14,24 +14,22 @@ def run(spec: NodeSpec) -> None:
     node = Node(spec)
     collector = PassCollector(node, "fine")
     node.announce()
-
-    def on_message(topic: str, msg) -> None:
-        state = collector.add(msg)
-        if state is None:
-            return
-        start = time.time()
-        plan, matches = state["plan"], state["matches"].matches
-        fine_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
-        t0 = time.perf_counter()
-        final = filter_poses(matches, collector.hypotheses(state), camera.K, config.filter, corners)
-        objects = to_detections(db, matches, final, camera.K, config.fine.max_error_sq)
-        ms = (time.perf_counter() - t0) * 1000
-        node.put(node.topics.detections, Detections(
-            msg.frame_id, state["matches"].name, objects,
-            {**plan.timings_ms, "fine": fine_ms, "filter": ms}, stamp(plan.stamps, "filter", start),
-            {**plan.by, "fine": collector.workers(state), "filtering": spec.node}))
-
-    node.run(on_message)
+    for topic, msg in node:
+        with node.handling(topic, msg):
+            state = collector.add(msg)
+            if state is None:
+                continue
+            start = time.time()
+            plan, matches = state["plan"], state["matches"].matches
+            fine_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
+            t0 = time.perf_counter()
+            final = filter_poses(matches, collector.hypotheses(state), camera.K, config.filter, corners)
+            objects = to_detections(db, matches, final, camera.K, config.fine.max_error_sq)
+            ms = (time.perf_counter() - t0) * 1000
+            node.put(node.topics.detections, Detections(
+                msg.frame_id, state["matches"].name, objects,
+                {**plan.timings_ms, "fine": fine_ms, "filter": ms}, stamp(plan.stamps, "filter", start),
+                {**plan.by, "fine": collector.workers(state), "filtering": spec.node}))
 
 
 if __name__ == "__main__":

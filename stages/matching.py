@@ -18,20 +18,18 @@ def run(spec: NodeSpec) -> None:
     node = node or Node(spec)
     process = spec.options.get("worker_id", spec.node)
     node.subscribe(node.topics.features(process), FeaturesMsg)
-
-    def on_features(topic: str, msg: FeaturesMsg) -> None:
-        start = time.time()
-        t0 = time.perf_counter()
-        matches = match_features(msg.features, index)
-        ms = (time.perf_counter() - t0) * 1000
-        node.put(node.topics.matches, MatchesMsg(msg.frame_id, msg.name, matches, {**msg.timings_ms, "match": ms},
-                                                 stamp(msg.stamps, "match", start), {**msg.by, "matching": process}))
-
     # subscribed: features may come. The stage token last: the launcher, which waits for it, starts the source
     # only when the source will see this process among the live ones
     node.announce(node.topics.worker_alive("matching", process))
     node.announce()
-    node.run(on_features)
+    for topic, msg in node:
+        with node.handling(topic, msg):
+            start = time.time()
+            t0 = time.perf_counter()
+            matches = match_features(msg.features, index)
+            ms = (time.perf_counter() - t0) * 1000
+            node.put(node.topics.matches, MatchesMsg(msg.frame_id, msg.name, matches, {**msg.timings_ms, "match": ms},
+                                                     stamp(msg.stamps, "match", start), {**msg.by, "matching": process}))
 
 
 if __name__ == "__main__":

@@ -11,22 +11,20 @@ def run(spec: NodeSpec) -> None:
     node, config, camera = Node(spec), spec.detector_config(), spec.camera_model()
     pool, collector = WorkerPool(node, "fine"), PassCollector(node, "coarse")
     node.announce()
-
-    def on_message(topic: str, msg) -> None:
-        state = collector.add(msg)
-        if state is None:
-            return
-        start = time.time()
-        plan = state["plan"]
-        coarse_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
-        t0 = time.perf_counter()
-        merged = merge_clusters(state["matches"].matches, collector.hypotheses(state), camera.K, config.merge)
-        ms = (time.perf_counter() - t0) * 1000
-        pool.dispatch(msg.frame_id, merged, camera.K, dataclasses.asdict(config.fine), config.seed, 1,
-                      {**plan.timings_ms, "coarse": coarse_ms, "merge": ms}, stamp(plan.stamps, "merge", start),
-                      {**plan.by, "coarse": collector.workers(state), "merging": spec.node})
-
-    node.run(on_message)
+    for topic, msg in node:
+        with node.handling(topic, msg):
+            state = collector.add(msg)
+            if state is None:
+                continue
+            start = time.time()
+            plan = state["plan"]
+            coarse_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
+            t0 = time.perf_counter()
+            merged = merge_clusters(state["matches"].matches, collector.hypotheses(state), camera.K, config.merge)
+            ms = (time.perf_counter() - t0) * 1000
+            pool.dispatch(msg.frame_id, merged, camera.K, dataclasses.asdict(config.fine), config.seed, 1,
+                          {**plan.timings_ms, "coarse": coarse_ms, "merge": ms}, stamp(plan.stamps, "merge", start),
+                          {**plan.by, "coarse": collector.workers(state), "merging": spec.node})
 
 
 if __name__ == "__main__":

@@ -1,11 +1,12 @@
 """What every stage process shares: its zenoh session, inbox, liveliness token and event loop.
 
-A stage is a small loop over incoming events (as in dora-rs's Python nodes): ``node.subscribe`` topics,
-``node.run(handler)`` calls ``handler(topic, message)`` for each decoded message and the stage publishes its
-result with ``node.put``. A message that does not decode, or that the handler fails on, is logged as one
-line naming the topic and the fault, and the loop goes on; so is a message of another graph run or model
-database (``NodeSpec.run``, ``NodeSpec.database``), which is dropped. SIGTERM or SIGINT ends the loop
-cleanly; a stage the launcher started dies with it (a parent-death signal), even inside a long handler.
+A stage is a small loop over incoming events, as dora-rs's Python nodes are: ``node.subscribe`` topics, then
+``for topic, message in node:`` gives each decoded message, the stage handles it inside
+``with node.handling(topic, message):`` and publishes its result with ``node.put``. A message that does not
+decode, or that the stage fails on, is logged as one line naming the topic and the fault, and the loop goes
+on; so is a message of another graph run or model database (``NodeSpec.run``, ``NodeSpec.database``), which
+is dropped. SIGTERM or SIGINT ends the loop cleanly (``node.stop()`` too); a stage the launcher started dies
+with it (a parent-death signal), even inside a long step.
 
 The inbox holds ``queue_size`` frames' worth of messages (a frame brings a stage up to
 ``INBOX_MESSAGES_PER_FRAME`` messages: matches, a plan, one result per worker), and at most
@@ -17,6 +18,7 @@ bounds what the whole graph holds.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import collections
@@ -349,29 +351,37 @@ class Node:
     def stop(self) -> None:
         self._stop.set()
 
-    def run(self, handler) -> None:
-        """Call ``handler(topic, message)`` for each message until stopped; then close the session."""
+    def __iter__(self):
+        """``(topic, message)`` for each decoded message until stopped; then the session closes. A message that
+        does not decode (or is another run's or database's) is one line, and the next one comes."""
         try:
             while self.running:
                 item = self.inbox.get(timeout=0.2)
                 if item is None:
                     continue
                 topic, data, expect = item
-                message = None
                 try:
                     message = self.decode(data, topic, expect)
-                    handler(topic, message)
                 except MessageError as exc:
                     log(self.spec.node, f"dropped a message: {exc}")
-                except Exception as exc:  # a stage must survive any single bad input
-                    fault = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-                    log(self.spec.node, f"topic {topic}: {fault}")
-                    frame_id = getattr(message, "frame_id", -1)
-                    if isinstance(frame_id, int) and frame_id >= 0:  # the frame will not complete: say so
-                        self.put(self.topics.dropped, FrameDropped(frame_id, getattr(message, "name", ""),
-                                                                   self.spec.stage, fault))
+                    continue
+                yield topic, message
         finally:
             self.close()
+
+    @contextlib.contextmanager
+    def handling(self, topic: str, message):
+        """Handle one message inside: a stage survives any single bad input. A failure is one line naming the
+        topic and the fault, and the frame the message was about is reported dropped (it will not complete)."""
+        try:
+            yield
+        except Exception as exc:
+            fault = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            log(self.spec.node, f"topic {topic}: {fault}")
+            frame_id = getattr(message, "frame_id", -1)
+            if isinstance(frame_id, int) and frame_id >= 0:
+                self.put(self.topics.dropped, FrameDropped(frame_id, getattr(message, "name", ""), self.spec.stage,
+                                                           fault))
 
     def close(self) -> None:
         if self.inbox.dropped:

@@ -26,44 +26,44 @@ def run(spec: NodeSpec) -> None:
     node.subscribe(node.topics.end, EndOfStream)
     node.announce()
     ready = HeldResults()
-    state = {"next": int(spec.options.get("resume_next", 0)), "total": None}
+    next_frame, total = int(spec.options.get("resume_next", 0)), None
 
-    def hold(frame_id: int, item, size: int) -> None:
-        refused = ready.add(frame_id, item, size, state["next"])
-        if refused and state["next"] <= frame_id < state["next"] + ready.horizon:  # full: the frame is lost, say so
-            ready.add(frame_id, FrameDropped(frame_id, getattr(item, "name", ""), "sink", refused), 0, state["next"])
+    def hold(frame_id: int, item, size: int, base: int) -> None:
+        refused = ready.add(frame_id, item, size, base)
+        if refused and base <= frame_id < base + ready.horizon:  # full: the frame is lost, say so
+            ready.add(frame_id, FrameDropped(frame_id, getattr(item, "name", ""), "sink", refused), 0, base)
         elif refused:
             log(spec.node, f"ignored a result: {refused}")
 
-    def on_message(topic: str, msg) -> None:
-        start = state["next"]
-        if isinstance(msg, EndOfStream):
-            if end_token and msg.token != end_token:
-                log(spec.node, f"ignored an end of stream at {msg.frames} frames: not the source's")
-                return
-            if msg.frames < state["next"]:
-                log(spec.node, f"ignored an end of stream at {msg.frames} frames: {state['next']} are printed")
-                return
-            state["total"] = msg.frames
-            for frame_id in msg.dropped:
-                hold(frame_id, FrameDropped(frame_id, "", "source", "graph busy"), 0)
-        elif msg.frame_id >= start:
-            hold(msg.frame_id, msg, 256 + len(msg.name) + 256 * len(getattr(msg, "objects", ())))  # about its size
-        while state["next"] in ready:
-            out = ready.pop(state["next"])
-            if isinstance(out, Detections):
-                latency = (time.time() - out.stamps["source"][0]) * 1000 if "source" in out.stamps else 0.0
-                print(format_result(out.name, out.objects, out.timings_ms, latency, as_json, out.by), flush=True)
-            else:
-                named = f" ({out.name})" if out.name else ""
-                log(spec.node, f"frame {out.frame_id}{named} dropped by {out.stage}: {out.reason}")
-            state["next"] += 1
-        if state["next"] > start:
-            node.put(node.topics.printed, SinkProgress(state["next"]))
-        if state["total"] is not None and state["next"] >= state["total"]:
-            node.stop()
-
-    node.run(on_message)
+    for topic, msg in node:
+        with node.handling(topic, msg):
+            start = next_frame
+            if isinstance(msg, EndOfStream):
+                if end_token and msg.token != end_token:
+                    log(spec.node, f"ignored an end of stream at {msg.frames} frames: not the source's")
+                    continue
+                if msg.frames < next_frame:
+                    log(spec.node, f"ignored an end of stream at {msg.frames} frames: {next_frame} are printed")
+                    continue
+                total = msg.frames
+                for frame_id in msg.dropped:
+                    hold(frame_id, FrameDropped(frame_id, "", "source", "graph busy"), 0, next_frame)
+            elif msg.frame_id >= start:
+                hold(msg.frame_id, msg, 256 + len(msg.name) + 256 * len(getattr(msg, "objects", ())),  # about its size
+                     next_frame)
+            while next_frame in ready:
+                out = ready.pop(next_frame)
+                if isinstance(out, Detections):
+                    latency = (time.time() - out.stamps["source"][0]) * 1000 if "source" in out.stamps else 0.0
+                    print(format_result(out.name, out.objects, out.timings_ms, latency, as_json, out.by), flush=True)
+                else:
+                    named = f" ({out.name})" if out.name else ""
+                    log(spec.node, f"frame {out.frame_id}{named} dropped by {out.stage}: {out.reason}")
+                next_frame += 1
+            if next_frame > start:
+                node.put(node.topics.printed, SinkProgress(next_frame))
+            if total is not None and next_frame >= total:
+                node.stop()
     sys.stdout.flush()
 
 

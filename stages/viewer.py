@@ -223,18 +223,19 @@ def run(spec: NodeSpec) -> None:
             time.sleep(0.2)  # the rest of its subscriptions, sent in the same breath
     node.announce()
 
-    def on_message(topic: str, message) -> None:
+    def show(topic: str, message) -> None:
         try:
             server.show(message, models, camera)
-        except Exception as exc:  # never Node.run's handling: that would report the frame dropped to the graph
+        except Exception as exc:  # never Node.handling's: that would report the frame dropped to the graph
             log(spec.node, f"topic {topic}: not shown ({type(exc).__name__}: {exc})")
 
     try:
-        node.run(on_message)
+        for topic, message in node:
+            show(topic, message)
         while (item := node.inbox.get(0)) is not None:  # drain: the last frames' results still reach clients
             topic, data, expect = item
             try:
-                on_message(topic, node.decode(data, topic, expect))
+                show(topic, node.decode(data, topic, expect))
             except MessageError:
                 pass
     finally:

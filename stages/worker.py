@@ -48,32 +48,30 @@ def run(spec: NodeSpec) -> None:
     for pass_name in passes:
         node.subscribe(node.topics.work(pass_name, worker), Work)
     node.announce()
-
-    def on_work(topic: str, work: Work) -> None:
-        start = time.time()
-        try:
-            config = check_work(work)
-        except ValueError as exc:
-            log(spec.node, f"topic {topic}: refused work for frame {work.frame_id}: {exc}")
-            return
-        stop_at = time.monotonic() + work.deadline_s
-        results = []
-        try:
-            for c in work.clusters:
-                results.append(estimate_cluster_poses(c, work.K, config, work.seed, work.pass_index, stop_at))
-                if time.monotonic() > stop_at and len(results) < len(work.clusters):
-                    raise DeadlineExceeded(f"{len(results)} of {len(work.clusters)} clusters done")
-        except DeadlineExceeded as exc:
-            log(spec.node, f"frame {work.frame_id}: gave its {work.pass_name} work up at the {work.deadline_s:g} s "
-                           f"deadline ({exc}); the scheduler has reassigned it")
-            return
-        node.put(node.topics.hypotheses(work.pass_name),
-                 Hypotheses(work.frame_id, work.pass_name, worker, [c.id for c in work.clusters], results,
-                            stamp(work.stamps, f"{work.pass_name}:{worker}", start)))
-
     for pass_name in passes:  # announce only once subscribed, so no work is sent before we listen
         node.announce(node.topics.worker_alive(pass_name, worker))
-    node.run(on_work)
+    for topic, work in node:
+        with node.handling(topic, work):
+            start = time.time()
+            try:
+                config = check_work(work)
+            except ValueError as exc:
+                log(spec.node, f"topic {topic}: refused work for frame {work.frame_id}: {exc}")
+                continue
+            stop_at = time.monotonic() + work.deadline_s
+            results = []
+            try:
+                for c in work.clusters:
+                    results.append(estimate_cluster_poses(c, work.K, config, work.seed, work.pass_index, stop_at))
+                    if time.monotonic() > stop_at and len(results) < len(work.clusters):
+                        raise DeadlineExceeded(f"{len(results)} of {len(work.clusters)} clusters done")
+            except DeadlineExceeded as exc:
+                log(spec.node, f"frame {work.frame_id}: gave its {work.pass_name} work up at the "
+                               f"{work.deadline_s:g} s deadline ({exc}); the scheduler has reassigned it")
+                continue
+            node.put(node.topics.hypotheses(work.pass_name),
+                     Hypotheses(work.frame_id, work.pass_name, worker, [c.id for c in work.clusters], results,
+                                stamp(work.stamps, f"{work.pass_name}:{worker}", start)))
 
 
 if __name__ == "__main__":
