@@ -8,10 +8,13 @@ the floor and wall are plain, or textured with other objects standing around (cl
 
 Each object is built with ``build_sfm_model`` (``--scale-length``: its true longest extent) and measured:
 
-- scale error: the similarity transform from the photos' built camera centres to their true ones;
-- frame: the rigid transform from the model frame onto the true object frame (per photo, from its built
-  and true pose); the spread of the per-photo transforms says whether one rigid transform maps the model
-  onto the object (2 mm, 0.5 degrees), the mean is the *tie* used to score detections;
+- the *tie*: the similarity that puts the model's points on the true surface (robust least squares,
+  ``fit_to_surface``), started from the one the object's own print gives (``texture_tie``: the model's
+  descriptors matched to the builder's model of the same print, which is in the true frame); its scale
+  gives the scale error, its rotation and offset how far the model's frame is from the true object's
+  (axes and origin: 2 mm, 0.5 degrees), and it maps true poses to the poses the sfm model should be
+  found in. The spread of the per-photo rotations (built against true) is reported too: that is the
+  photos' own pose noise;
 - detection: the accuracy suite's cluttered object scenes of these objects (``bench.accuracy.solid_frames``),
   detected with the sfm models and, on the same frames, with the box and cylinder builders' models of the
   same objects; scored one to one at 1 cm and 3 degrees;
@@ -159,6 +162,41 @@ def photo_rotations(built: dict, truth: dict) -> tuple[np.ndarray, float]:
     return A, float(max(rotation_angle_deg(A, x) for x in As))
 
 
+def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """The similarity dst ~ s R src + b of least squares (Umeyama 1991): s, R, b."""
+    ms, md = src.mean(0), dst.mean(0)
+    U, S, Vt = np.linalg.svd((dst - md).T @ (src - ms) / len(src))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / ((src - ms) ** 2).sum(1).mean())
+    return s, R, md - s * R @ ms
+
+
+def texture_tie(model, truth_model, seed: int, tolerance: float = 0.003) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation and offset (A, b), x_true ~ A (s x) + b, that the object's own print gives: each sfm
+    point's descriptors matched to the true model's (built from the same print in the true frame; ratio
+    test), then a RANSAC similarity over the 3D pairs (inliers within ``tolerance`` m). Unlike the photos'
+    poses it fixes a can's turn about its axis as well as the rest."""
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(model.descriptors.astype(np.float32),
+                                               truth_model.descriptors.astype(np.float32), k=2)
+    good = [(m.queryIdx, m.trainIdx) for m, n in (p for p in pairs if len(p) == 2) if m.distance < 0.8 * n.distance]
+    src = model.points[[q for q, _ in good]].astype(np.float64)
+    dst = truth_model.points[[t for _, t in good]].astype(np.float64)
+    rng, best = np.random.default_rng(seed), np.zeros(len(src), bool)
+    for _ in range(1000):
+        pick = rng.choice(len(src), 3, replace=False)
+        if np.linalg.norm(np.cross(src[pick[1]] - src[pick[0]], src[pick[2]] - src[pick[0]])) < 1e-6:
+            continue  # the same point twice (a point keeps several descriptors), or three in a line
+        s, R, b = similarity(src[pick], dst[pick])
+        inliers = np.linalg.norm(src @ (s * R).T + b - dst, axis=1) < tolerance
+        if inliers.sum() > best.sum():
+            best = inliers
+    if best.sum() < 6:
+        raise ValueError(f"{model.name}: its print does not match the true model's ({best.sum()} pairs agree)")
+    s, R, b = similarity(src[best], dst[best])
+    return R, b
+
+
 def frame_error_deg(shape, A: np.ndarray) -> float:
     """How far (degrees) the model's axes are from the true object's, given the rotation ``A`` from the
     model frame to the true frame: both have y down along the floor's normal, so for a box the nearest of
@@ -207,9 +245,8 @@ def build_world(seed: int, root: Path) -> tuple[list[PhotoSet], list[dict], list
             models.append(None)
             progress(f"sfm seed {seed}: {name} failed: {exc}")
             continue
-        A, spread_deg = photo_rotations(result.poses, ps.truth)
-        b0 = np.mean([ps.truth[n][0].T @ (t - ps.truth[n][1]) for n, (_, t) in result.poses.items()], axis=0)
-        fit = fit_to_surface(shape, result.model.points, A, b0)
+        _, spread_deg = photo_rotations(result.poses, ps.truth)
+        fit = fit_to_surface(shape, result.model.points, *texture_tie(result.model, build_solid(shape, name), seed))
         row.update(build_s=time.perf_counter() - t0, photos=len(result.poses), points=len(result.model.points),
                    scale_error=1.0 / fit["scale"] - 1.0, focal=result.focal, focal_error=result.focal / ps.camera.fx - 1.0,
                    spread_deg=spread_deg, surface_mm_median=fit["surface_mm_median"],

@@ -388,6 +388,30 @@ def background_planes(xyz: np.ndarray, centres: np.ndarray, tolerance: float, se
     return planes
 
 
+def floor_plane(xyz: np.ndarray, plane: tuple[np.ndarray, float], object_points: np.ndarray,
+                tolerance: float) -> tuple[np.ndarray, float]:
+    """``plane`` refitted (least squares) on its points that do not lie over the object's footprint (its
+    points' convex hull on the plane, widened by 3 tolerances), within ``tolerance``, then a half and a
+    quarter of it of the last fit: the floor cannot be seen under the object, and the lowest few
+    millimetres of this and other objects, within the tolerance, lift and tilt it (measured: 6 mm at a
+    box, 0.7 degrees)."""
+    n, d = plane
+    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    flat = np.column_stack([xyz @ e1, xyz @ np.cross(n, e1)]).astype(np.float32)
+    hull = cv2.convexHull(flat[object_points])
+    outside = np.array([cv2.pointPolygonTest(hull, (float(u), float(v)), True) < -3 * tolerance for u, v in flat])
+    for band in (tolerance, tolerance / 2, tolerance / 4):  # tighter each time: lifted points fall away
+        on = (np.abs(xyz @ n + d) < band) & outside
+        if on.sum() < 30:
+            break
+        c = xyz[on].mean(0)
+        m = np.linalg.svd(xyz[on] - c)[2][2]
+        n = m if m @ n > 0 else -m
+        d = float(-n @ c)
+    return n, d
+
+
 def viewed_centre(poses: dict) -> np.ndarray:
     """The point nearest to every photo's optical axis (least squares): where the photos look."""
     A, b = np.zeros((3, 3)), np.zeros(3)
@@ -452,10 +476,26 @@ def object_axes(xyz: np.ndarray, down: np.ndarray, view: np.ndarray, quantile: f
     return np.stack([np.cross(y, z), y, z])
 
 
-def bounding_box(xyz: np.ndarray, axes: np.ndarray, plane, quantile: float) -> tuple[np.ndarray, np.ndarray]:
-    """The points' bounding box in the object axes (min, max corners; each side from the ``quantile`` to
-    the ``1 - quantile`` point), reaching down to the plane when there is one."""
-    lo, hi = np.quantile(xyz @ axes.T, [quantile, 1 - quantile], axis=0)
+def side_position(c: np.ndarray, edge: float, band: float) -> float:
+    """Where the object's side is, from the points' coordinates ``c`` along one axis and their quantile
+    ``edge`` there: the densest place within ``band`` of it (a Gaussian kernel density's mode, the kernel a
+    quarter of the band). A flat face's points pile up at the face and a curved side's at its extreme,
+    while their noise spreads them both ways, so the quantile itself lies outside by about the noise."""
+    near = c[np.abs(c - edge) < 2 * band]
+    grid = np.linspace(edge - band, edge + band, 81)
+    density = np.exp(-0.5 * ((grid[:, None] - near[None, :]) / (band / 4)) ** 2).sum(1)
+    return float(grid[int(np.argmax(density))])
+
+
+def bounding_box(xyz: np.ndarray, axes: np.ndarray, plane, quantile: float,
+                 band: float) -> tuple[np.ndarray, np.ndarray]:
+    """The points' bounding box in the object axes (min, max corners): its sides along x and z where the
+    points pile up near their ``quantile`` and ``1 - quantile`` points (``side_position``), the top at
+    the ``quantile`` point, the bottom on the plane when there is one."""
+    c = xyz @ axes.T
+    lo, hi = np.quantile(c, [quantile, 1 - quantile], axis=0)
+    for k in (0, 2):
+        lo[k], hi[k] = side_position(c[:, k], lo[k], band), side_position(c[:, k], hi[k], band)
     if plane is not None:  # the plane's height along y, at the points' centre
         centre = xyz.mean(0)
         hi[1] = centre @ axes[1] - (centre @ plane[0] + plane[1]) / (axes[1] @ plane[0])
@@ -646,11 +686,13 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
         plane = None
     if keep.sum() < 10:
         raise SfmError(f"only {int(keep.sum())} object points reconstruct (need 10): photograph a textured object")
+    if plane is not None:
+        plane = floor_plane(xyz, plane, keep, tolerance)
     xyz, desc = xyz[keep], [d for d, k in zip(desc, keep) if k]
     first = poses[min(poses)]
     down = plane[0] if plane is not None else photo_down
     axes = object_axes(xyz, down, first[0][2], options.quantile)
-    lo, hi = bounding_box(xyz, axes, plane, options.quantile)
+    lo, hi = bounding_box(xyz, axes, plane, options.quantile, 2 * tolerance)
     inside = np.all((xyz @ axes.T > lo - tolerance) & (xyz @ axes.T < hi + tolerance), axis=1)
     xyz, desc = xyz[inside], [d for d, k in zip(desc, inside) if k]
     if options.silhouette_reach > 0:
