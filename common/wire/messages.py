@@ -296,7 +296,7 @@ def _from_wire(tp: Any, value: Any, where: str) -> Any:
         known = fields(tp)
         unknown = set(value) - {name for name, _, _ in known}
         if unknown:
-            raise ValueError(f"{where}: unknown field {sorted(unknown, key=str)[0]!r}")
+            raise ValueError(f"{where}: unknown field {sorted(unknown, key=str)[0]!r:.64}")
         missing = [name for name, _, required in known if required and name not in value]
         if missing:
             raise ValueError(f"{where}: missing field '{missing[0]}'")
@@ -310,7 +310,7 @@ def _from_wire(tp: Any, value: Any, where: str) -> Any:
     if origin is list and args:
         return [_from_wire(args[0], v, f"{where}[{i}]") for i, v in enumerate(value)]
     if origin is dict and args:
-        return {_from_wire(args[0], k, where): _from_wire(args[1], v, f"{where}[{k!r}]") for k, v in value.items()}
+        return {_from_wire(args[0], k, where): _from_wire(args[1], v, f"{where}[{k!r:.64}]") for k, v in value.items()}
     return float(value) if tp is float else value
 
 
