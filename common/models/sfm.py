@@ -115,6 +115,7 @@ def colmap_camera(camera: Camera) -> tuple[str, str]:
     return "FULL_OPENCV", colmap_params(params + dist[:8])
 
 
+PHONE_FOCAL_35MM = 26.0  # a phone's main camera, 35 mm-equivalent (24-28 mm): the guess without EXIF
 FOCAL_PLANE_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}  # EXIF FocalPlaneResolutionUnit: inch, cm, mm, um
 
 
@@ -145,7 +146,8 @@ def photo_camera(photo_dir: Path, names: list[str], camera: Camera | None,
                  progress: Callable[[str], None]) -> tuple[str, str, bool]:
     """One camera for all the photos, as COLMAP's model name and parameters, and whether its focal length
     is to be refined (self-calibration): ``camera`` when given; else the focal length that the photos'
-    EXIF tags agree on; else a guess (1.2 x the larger side, COLMAP's) that bundle adjustment refines."""
+    EXIF tags agree on; else a phone's main camera (``PHONE_FOCAL_35MM``) as the guess that bundle
+    adjustment refines."""
     if camera is not None:
         progress(f"camera: calibrated, fx {camera.fx:.1f} px (held fixed)")
         return (*colmap_camera(camera), False)
@@ -161,7 +163,7 @@ def photo_camera(photo_dir: Path, names: list[str], camera: Camera | None,
                  f"{min(focals):.0f}-{max(focals):.0f} px, not one camera: self-calibrating")
     else:
         progress("camera: no EXIF focal length: self-calibrating")
-    return "SIMPLE_PINHOLE", colmap_params((1.2 * max(w, h), w / 2, h / 2)), True
+    return "SIMPLE_PINHOLE", colmap_params((PHONE_FOCAL_35MM * np.hypot(w, h) / 43.27, w / 2, h / 2)), True
 
 
 def write_database(db_path: Path, photo_dir: Path, names: list[str], camera_model: str, camera_params: str,
