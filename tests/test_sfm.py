@@ -20,7 +20,8 @@ from common.models.database import ModelDatabase
 from common.detect.pipeline import Detector
 from common.scenes.render import Box, Cylinder, Placement, orbit_poses, render_objects, table_texture, tabletop_photo
 from common.detect.features import Features
-from common.models.sfm import SfmError, background_planes, build_sfm_model, exif_focal_px, masked
+from common.models.sfm import (SfmError, background_planes, build_sfm_model, exif_focal_px, image_gradient,
+                               masked, outline_height)
 from common.scenes.synthetic import background, card_texture
 from launcher.cli import main
 from test_builders import pose_errors, scene_poses
@@ -218,3 +219,26 @@ def test_cli_build_records_its_scale_and_draws_a_preview(built, tmp_path, capsys
     dims = sorted(float(v) for v in re.search(r"box ([\d.]+) x ([\d.]+) x ([\d.]+) m", line).groups())
     assert dims[-1] == 0.16 and np.allclose(dims, sorted(SIZE), rtol=0.03), line
     assert "from --scale-length 0.16 m, the box's longest edge" in line and "30 of 30 photos" in line
+
+
+def test_a_cans_top_is_found_from_its_outline_where_its_points_stop_short():
+    """Points on the label only up to 8 mm below the rim (as SIFT's keypoints stop short of it): the outline
+    of the footprint, lifted to the right height, lies on the rim in every photo, so the top comes out at
+    the rim, not at the highest points, within a millimetre; and the bottom likewise."""
+    can = Cylinder(card_texture(6, 480, 270), RADIUS, HEIGHT)
+    rng = np.random.default_rng(0)
+    angle, y = rng.uniform(0, 2 * np.pi, 400), rng.uniform(-HEIGHT / 2 + 0.008, HEIGHT / 2 - 0.008, 400)
+    xyz = np.column_stack([RADIUS * np.cos(angle), y, RADIUS * np.sin(angle)])
+    views = []
+    for i, (rvec, tvec) in enumerate(orbit_poses(12, 0.4, seed=2)):
+        image = render_objects(CAMERA.K, background(80 + i, 640, 480), [Placement(can, rvec, tvec)], seed=i)
+        R, t = rvec_to_matrix(rvec), np.asarray(tvec, np.float64)
+
+        def project(points, R=R, t=t):
+            cam = points @ R.T + t
+            return cam[:, :2] / cam[:, 2:] * [CAMERA.fx, CAMERA.fy] + [CAMERA.cx, CAMERA.cy]
+        views.append((image_gradient(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)), project))
+    top, voted = outline_height(views, xyz, np.eye(3), np.linspace(y.min(), y.min() - 0.03, 121))
+    bottom, _ = outline_height(views, xyz, np.eye(3), np.linspace(y.max(), y.max() + 0.03, 121))
+    assert voted == 12
+    assert abs(top + HEIGHT / 2) < 0.001 and abs(bottom - HEIGHT / 2) < 0.001, (top, bottom, y.min(), y.max())
