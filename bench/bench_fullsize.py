@@ -239,7 +239,8 @@ def soak_real(frames: int) -> tuple[object, str]:
     progress(f"soak: {frames} real 1280x720 frames through the shipped graph")
     result = soak(frames, images, camera, EXAMPLE / "models", warmup=warmup, sample_every=max(1, frames // 40),
                   report_every=max(1, frames // 10))
-    text = soak_report(result, 1.0, 4, (camera.width, camera.height), (load0, os.getloadavg()[0]))
+    text = soak_report(result, 1.0, 4, (camera.width, camera.height), (load0, os.getloadavg()[0]),
+                       "the {n} real frames at {size} (their JPEG files) in turn, the 14 real models")
     return result, text.replace("# Soak: frames through", "## Soak: the real frames through", 1)
 
 

@@ -342,7 +342,8 @@ def passed(result: SoakResult) -> bool:
             and not result.printed_mismatched and result.printed == result.frames and result.exit_code == 0)
 
 
-def report(result: SoakResult, scale: float, window: int, size: tuple, load: tuple) -> str:
+def report(result: SoakResult, scale: float, window: int, size: tuple, load: tuple,
+           inputs: str = "the demo's {n} frames at {size} (scale {scale}) in turn, 3 card models") -> str:
     ready, start, end = result.rss("ready"), result.rss("start"), result.rss("end")
     lat = sorted(result.latencies_ms)
     p99 = lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else float("nan")
@@ -350,8 +351,9 @@ def report(result: SoakResult, scale: float, window: int, size: tuple, load: tup
     lines = [
         "# Soak: frames through the graph with nothing dropped, resident memory of every process",
         "",
-        f"{os.cpu_count()} cores; the demo's {len(result.first_printed) or '?'} frames at {size[0]}x{size[1]} "
-        f"(scale {scale}) in turn, 3 card models; at most {window} frames in flight; OpenCV {cv2.__version__}; "
+        f"{os.cpu_count()} cores; "
+        f"{inputs.format(n=len(result.first_printed) or '?', size=f'{size[0]}x{size[1]}', scale=scale)}; "
+        f"at most {window} frames in flight; OpenCV {cv2.__version__}; "
         f"load average {load[0]:.1f} before, {load[1]:.1f} after.",
         "",
         f"- frames sent **{result.sent}**, completed **{result.completed}**, dropped **{len(result.dropped)}**, "

@@ -7,11 +7,13 @@ The mode is ``zenoh.shared_memory`` of dataflow.yaml (``moped launch --shared-me
 - ``buffers`` (the default): a process writes each payload of at least ``MIN_BYTES`` into a buffer of a
   shared-memory pool of its own and publishes the buffer. A subscriber on the same machine maps it and
   copies it once, into its inbox; to one that is not (another machine, a session with shared memory off)
-  zenoh sends the bytes over the network, and the router does the same on each of its links. A payload
-  that finds no room in the pool, and every smaller one, goes as bytes (zenoh's own pool is off). The pool is one POSIX segment,
-  made at the first such payload and sized for ``POOL_PAYLOADS`` of it (within ``POOL_MIN``..``POOL_MAX``):
-  zenoh maps a segment whole into every process that receives from it, the router included, so RSS counts
-  its pages in each of them (PSS shares them out), and it is kept to what the process sends.
+  zenoh sends the bytes over the network, and the router does the same on each of its links. Smaller
+  payloads, and one that finds the pool full, go as bytes (zenoh's own pool is off in this mode). A pool
+  is one POSIX segment, made at the first large payload for ``POOL_PAYLOADS`` of its size (within
+  ``POOL_MIN``..``POOL_MAX``); a payload over half of it makes a new pool for three of its own size (the
+  old one stays, for the buffers still in flight). zenoh maps a segment whole into every process that
+  receives from it, the router included, so RSS counts its pages in each of them (PSS shares them out):
+  pools are kept to what the process sends.
 - ``zenoh``: zenoh's own: each message over 3 KB is copied into the session's 16 MiB pool when it fits
   (zenoh 1.x ``transport/shared_memory/transport_optimization``), over TCP when it does not.
 - ``off``: no shared memory in the session; the router's ``off`` sends everything through it over TCP.
@@ -56,7 +58,7 @@ class SharedMemory:
 
     def __init__(self, mode: str = DEFAULT_MODE, pool_bytes: int = 0):
         self.mode, self.pool_bytes = check_mode(mode), pool_bytes  # 0: sized by the first large payload
-        self._provider = None
+        self._providers = []  # the pools made, the newest last (an older one may hold buffers in flight)
         self._lock = threading.Lock()  # publishers and subscribers call in from several threads
         self.sent = {"shared memory": 0, "bytes": 0}  # large payloads published: in buffers, as bytes
         self.counts = {"shared memory": [0, 0], "network": [0, 0]}  # large payloads received: [messages, bytes]
@@ -68,13 +70,14 @@ class SharedMemory:
             return data
         buffer = None
         with self._lock:
-            if self.mode == "buffers" and not self.pool_bytes:
-                self.pool_bytes = min(POOL_MAX, max(POOL_MIN, POOL_PAYLOADS * len(data)))
+            wanted = min(POOL_MAX, max(POOL_MIN, POOL_PAYLOADS * len(data)))
+            first = self.mode == "buffers" and not self._providers
+            if first or (self.mode == "buffers" and len(data) > self.pool_bytes // 2 and wanted > self.pool_bytes):
+                self.pool_bytes = (self.pool_bytes or wanted) if first else wanted
+                self._providers.append(zenoh.shm.ShmProvider.default_backend(self.pool_bytes))
             if self.mode == "buffers" and len(data) <= self.pool_bytes // 2:
-                if self._provider is None:
-                    self._provider = zenoh.shm.ShmProvider.default_backend(self.pool_bytes)
                 try:  # never waits: a pool full after collecting and defragmenting sends the bytes instead
-                    buffer = self._provider.alloc(len(data), zenoh.shm.GarbageCollect(zenoh.shm.Defragment()))
+                    buffer = self._providers[-1].alloc(len(data), zenoh.shm.GarbageCollect(zenoh.shm.Defragment()))
                 except zenoh.ZError:
                     pass
             self.sent["bytes" if buffer is None else "shared memory"] += 1

@@ -28,6 +28,9 @@ def test_large_payloads_go_in_buffers_of_the_process_pool_and_the_rest_as_bytes(
     sized = SharedMemory("buffers")  # no pool given: sized for three of its first large payload, at least 16 MiB
     sized.payload(large)
     assert sized.pool_bytes == POOL_MIN
+    grown = sized.payload(b"g" * (POOL_MIN // 2 + 1))  # over half of it: a new pool for three of that size
+    assert type(grown).__name__ == "ZShmMut" and sized.pool_bytes == 3 * (POOL_MIN // 2 + 1)
+    assert sized.sent == {"shared memory": 2, "bytes": 0}
 
 
 def test_a_session_without_shared_memory_gets_the_buffers_over_the_network_with_the_same_bytes():
