@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def point_keys(xy: np.ndarray) -> np.ndarray:
@@ -26,11 +25,13 @@ def matrix_to_rvec(R: np.ndarray) -> np.ndarray:
 
 def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     """Rotation matrix to a unit quaternion (x, y, z, w) with w >= 0."""
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial takes ~260 ms to import
     return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat(canonical=True)
 
 
 def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     """Quaternion (x, y, z, w), normalised first, to a rotation matrix."""
+    from scipy.spatial.transform import Rotation
     return Rotation.from_quat(np.asarray(q, dtype=np.float64)).as_matrix()
 
 
