@@ -2,8 +2,12 @@
 frames: throughput against the CPU bound, resident memory of every stage process.
 
     moped bench fullsize [--resolutions 1920x1080,4000x3000] [--memory-modes buffers,zenoh,off]
-                         [--fullsize-frames N] [--soak-frames 1000]
+                         [--fullsize-frames N] [--fullsize-rounds 2] [--soak-frames 1000]
     python -m bench.bench_fullsize ...
+
+First the transport alone: payloads of a raw frame of each size and of 10,000 keypoints' features, from
+this process through a router to a subscriber process (``echo``), in each mode, 9 of each: the median time
+from put to arrival and how they came.
 
 Frames: the six real frames (../shared/moped-example) made W x H. A size of their 16:9 shape (1920x1080) is
 the frames resized (1.5x, the camera scaled with them); another (4000x3000) is tiled: each frame at its own
@@ -13,13 +17,15 @@ the real one. They travel as raw pixels, as a camera or video source sends them 
 4000x3000x3: 36 MiB a frame).
 
 Each size runs through ``moped launch --source external`` (bench.bench_soak's ``soak``: this process
-publishes the frames with at most ``--window`` unfinished, as a source would) with two extraction replicas,
-once per shared-memory mode (stages.shared_memory: buffers, zenoh, off), the modes one after the other in
-one run. Throughput is counted once the pipeline is full (from the ``warm-up``-th finished frame to the
-last); the CPU bound is bench.bench_graph's: cores / the median single-threaded CPU seconds of one frame's
-decode + detect in process, measured in the same run on the same frames. Memory: each process's VmRSS
-after every frame, its peak (VmHWM) and its shared-memory pages (RssShmem) at the end. Every mode must give
-every frame, none dropped, and the same detections for each image as every other mode.
+publishes the frames with at most ``WINDOW`` unfinished, as a source would) with two extraction replicas,
+once per shared-memory mode (stages.shared_memory: buffers, zenoh, off) and round, the modes taking turns.
+Throughput is counted once the pipeline is full (from the ``warm-up``-th finished frame to the last), a
+mode's is the median of its rounds; the CPU bound is bench.bench_graph's: cores / the median
+single-threaded CPU seconds of one frame's decode + detect in process, measured in the same run on the
+same frames. Other work on the machine (its busy CPU time less the graph's and this process's) is
+reported, with the bound on the cores it left. Memory: each process's VmRSS after every frame, its peak
+(VmHWM), and at the end its shared-memory pages (RssShmem) and PSS. Every mode must give every frame, none
+dropped, and the same detections for each image as every other mode and round.
 
 Then ``--soak-frames`` (default 1,000) of the real 1280x720 frames (their JPEG files, the shipped
 dataflow.yaml) through bench.bench_soak's soak, with its flat-memory verdict. Writes
