@@ -392,26 +392,24 @@ def background_planes(xyz: np.ndarray, centres: np.ndarray, tolerance: float, se
 
 def floor_plane(xyz: np.ndarray, plane: tuple[np.ndarray, float], object_points: np.ndarray,
                 tolerance: float) -> tuple[np.ndarray, float]:
-    """``plane`` refitted (least squares) on its points that do not lie over the object's footprint (its
-    points' convex hull on the plane, widened by 3 tolerances), within ``tolerance``, then a half and a
-    quarter of it of the last fit: the floor cannot be seen under the object, and the lowest few
-    millimetres of this and other objects, within the tolerance, lift and tilt it (measured: 6 mm at a
-    box, 0.7 degrees)."""
+    """``plane`` found again (``fit_plane``, a quarter of ``tolerance``) among its points within
+    ``tolerance`` that do not lie over the object's footprint (its points' convex hull on the plane,
+    widened by 3 tolerances): the floor cannot be seen under the object, and the lowest few millimetres
+    of this and other objects, within the tolerance, lift and tilt a plane fitted to all of them
+    (measured: 5 mm at a box), while the floor's own points agree closely."""
     n, d = plane
     e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
     flat = np.column_stack([xyz @ e1, xyz @ np.cross(n, e1)]).astype(np.float32)
     hull = cv2.convexHull(flat[object_points])
     outside = np.array([cv2.pointPolygonTest(hull, (float(u), float(v)), True) < -3 * tolerance for u, v in flat])
-    for band in (tolerance, tolerance / 2, tolerance / 4):  # tighter each time: lifted points fall away
-        on = (np.abs(xyz @ n + d) < band) & outside
-        if on.sum() < 30:
-            break
-        c = xyz[on].mean(0)
-        m = np.linalg.svd(xyz[on] - c)[2][2]
-        n = m if m @ n > 0 else -m
-        d = float(-n @ c)
-    return n, d
+    candidates = np.flatnonzero((np.abs(xyz @ n + d) < tolerance) & outside)
+    if len(candidates) < 30:
+        return plane
+    m, _, inliers = fit_plane(xyz[candidates], tolerance / 4, seed=0)  # the floor's own points agree closely
+    c = xyz[candidates[inliers]].mean(0)
+    m = m if m @ n > 0 else -m
+    return m, float(-m @ c)
 
 
 def viewed_centre(poses: dict) -> np.ndarray:
