@@ -206,7 +206,7 @@ def solid_pose(rng, shape, camera, distance: float) -> tuple[np.ndarray, np.ndar
     lying = np.eye(3)
     if isinstance(shape, Box) and rng.random() < 0.3:
         lying = rvec_to_matrix(np.array([np.pi / 2, 0, 0]) if rng.random() < 0.5 else np.array([0, 0, np.pi / 2]))
-    elevation = rvec_to_matrix(np.array([-np.radians(rng.uniform(0, 60)), 0.0, 0.0]))
+    elevation = rvec_to_matrix(np.array([np.radians(rng.uniform(0, 60)), 0.0, 0.0]))  # y (down) away from the camera
     roll = rvec_to_matrix(np.array([0.0, 0.0, np.radians(rng.normal(0, 6))]))
     u, v = rng.uniform(0.15, 0.85) * camera.width, rng.uniform(0.15, 0.85) * camera.height
     tvec = distance * np.array([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, 1.0])
