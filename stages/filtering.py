@@ -19,10 +19,8 @@ def run(spec: NodeSpec) -> None:
             state = collector.add(msg)
             if state is None:
                 continue
-            start = time.time()
-            plan, matches = state["plan"], state["matches"].matches
-            fine_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
-            t0 = time.perf_counter()
+            start, plan, matches = time.time(), state["plan"], state["matches"].matches
+            fine_ms, t0 = collector.pass_ms(state, start), time.perf_counter()
             final = filter_poses(matches, collector.hypotheses(state), camera.K, config.filter, corners)
             objects = to_detections(db, matches, final, camera.K, config.fine.max_error_sq)
             ms = (time.perf_counter() - t0) * 1000

@@ -16,10 +16,8 @@ def run(spec: NodeSpec) -> None:
             state = collector.add(msg)
             if state is None:
                 continue
-            start = time.time()
-            plan = state["plan"]
-            coarse_ms = (start - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
-            t0 = time.perf_counter()
+            start, plan = time.time(), state["plan"]
+            coarse_ms, t0 = collector.pass_ms(state, start), time.perf_counter()
             merged = merge_clusters(state["matches"].matches, collector.hypotheses(state), camera.K, config.merge)
             ms = (time.perf_counter() - t0) * 1000
             pool.dispatch(msg.frame_id, merged, camera.K, dataclasses.asdict(config.fine), config.seed, 1,

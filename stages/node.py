@@ -647,6 +647,12 @@ class PassCollector:
         return None
 
     @staticmethod
+    def pass_ms(state: dict, now: float) -> float:
+        """The pass's wall time: from its plan's sending until ``now`` (0 for a frame without clusters)."""
+        plan = state["plan"]
+        return (now - plan.sent_at) * 1000 if plan.cluster_ids else 0.0
+
+    @staticmethod
     def workers(state: dict) -> list:
         """The workers whose results the frame used (for ``by``), sorted."""
         return sorted({state["by"][cid] for cid in state["plan"].cluster_ids})
