@@ -164,7 +164,8 @@ def soak(frames: int, images: list[Path], camera: Camera, models: Path, window: 
     result = SoakResult(frames, warmup=min(warmup, frames))
     cmd = [sys.executable, "-m", "launcher.cli", "launch", *([dataflow] if dataflow else []), "--source", "external",
            "--listen", "tcp/127.0.0.1:0", "--json", "--models", str(models), "--seed", "0",
-           "--intrinsics", f"{camera.fx!r},{camera.fy!r},{camera.cx!r},{camera.cy!r}", "--shared-memory", shared_memory]
+           "--intrinsics", f"{camera.fx!r},{camera.fy!r},{camera.cx!r},{camera.cy!r}", "--shared-memory", shared_memory,
+           "--transport-report"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     err = LaunchStderr(proc.stderr)
     result.stderr = err.lines

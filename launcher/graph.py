@@ -87,7 +87,7 @@ class Graph:
     def __init__(self, flow: Dataflow, db: ModelDatabase, camera: Camera, config: dict, source: str,
                  as_json: bool = False, frames: int = 0, cv_threads: int = 1, record: str | None = None,
                  live_fps: float = 0.0, connect: str | None = None, foxglove: str | None = None,
-                 foxglove_wait: float = 0.0, ros2: int | None = None):
+                 foxglove_wait: float = 0.0, ros2: int | None = None, transport_report: bool = False):
         # One run id per launch, one database per run: every stage loads the launcher's snapshot of it and
         # every message names both, so neither a process of another graph nor a changed models folder can
         # slip into this run's results.
@@ -97,6 +97,7 @@ class Graph:
         self.model_names, self.models = db.names, str(snapshot_database(db, self.database))
         self.flow, self.camera, self.config = flow, camera, config
         self.source, self.as_json, self.frames, self.cv_threads = source, as_json, frames, cv_threads
+        self.transport_report = transport_report
         self.record, self.recording, self.live_fps = record, None, live_fps
         self.foxglove, self.foxglove_wait = foxglove, foxglove_wait  # the live view's [HOST:]PORT, if any
         self._stopping = threading.Event()  # set by a signal while the graph starts (Graph.run)
@@ -117,7 +118,8 @@ class Graph:
         return NodeSpec(node_id, stage, self.endpoint, self.flow.prefix, queue_size, policy,
                         self.config, self.models, self.camera.to_dict(),
                         {"cv_threads": self.cv_threads, "deadlines": deadlines,
-                         "shared_memory": self.flow.shared_memory, **options},
+                         "shared_memory": self.flow.shared_memory, "transport_report": self.transport_report,
+                         **options},
                         self.flow.credentials or "", self.run_id, self.database)
 
     def user_spec(self, node: NodeDef) -> NodeSpec:
@@ -521,7 +523,7 @@ def cmd_launch(args) -> int:
     try:
         graph = Graph(flow, db, camera, overrides, source, args.json, args.frames, args.cv_threads,
                       args.record, args.live_fps, args.connect, foxglove, args.foxglove_wait,
-                      ros2=args.ros2)
+                      ros2=args.ros2, transport_report=args.transport_report)
         return graph.run()
     except (RuntimeError, RecordingError, ModelError) as exc:
         fail(str(exc))
@@ -617,6 +619,8 @@ def add_commands(sub) -> None:
     p.add_argument("--shared-memory", choices=SHARED_MEMORY_MODES, help="zenoh shared memory for large messages "
                    "between processes of one machine: buffers (default: each stage's own pool), zenoh (zenoh's "
                    "16 MiB pool) or off (TCP); overrides zenoh.shared_memory of dataflow.yaml")
+    p.add_argument("--transport-report", action="store_true",
+                   help="each stage says at its end how its large messages went (shared memory or the network)")
     p.add_argument("--ros2", nargs="?", type=int, const=0, default=None, metavar="DOMAIN",
                    help="publish images, camera info, TF and detections to ROS 2 as rmw_zenoh does, in ROS domain "
                         "DOMAIN (default 0); with --connect to an rmw_zenohd router, ROS 2 nodes subscribe directly")

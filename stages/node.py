@@ -257,7 +257,8 @@ class Node:
 
     def __init__(self, spec: NodeSpec):
         self.spec = spec
-        self.shared_memory = SharedMemory(spec.options.get("shared_memory", DEFAULT_MODE))
+        self.shared_memory = SharedMemory(spec.options.get("shared_memory", DEFAULT_MODE),
+                                          warn=lambda line: log(spec.node, line))
         self.session = open_client(spec.endpoint, spec.credentials or None,
                                    float(spec.options.get("connect_wait_s", CONNECT_WAIT_S)), self.shared_memory.mode)
         joined = not spec.run
@@ -386,7 +387,7 @@ class Node:
     def close(self) -> None:
         if self.inbox.dropped:
             log(self.spec.node, f"dropped {self.inbox.dropped} queued messages (queue_policy drop-oldest)")
-        ways = self.shared_memory.summary()
+        ways = self.shared_memory.summary() if self.spec.options.get("transport_report") else None
         if ways:
             log(self.spec.node, ways)
         for _, token in self._tokens:

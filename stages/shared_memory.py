@@ -56,8 +56,9 @@ class SharedMemory:
     """One process's side of the mode: what it publishes (``payload``) and what it received (``received``,
     counted by the way it came: ``summary``)."""
 
-    def __init__(self, mode: str = DEFAULT_MODE, pool_bytes: int = 0):
+    def __init__(self, mode: str = DEFAULT_MODE, pool_bytes: int = 0, warn=lambda line: None):
         self.mode, self.pool_bytes = check_mode(mode), pool_bytes  # 0: sized by the first large payload
+        self.warn = warn  # told once, in one line, when no pool can be made (everything then goes as bytes)
         self._providers = []  # the pools made, the newest last (an older one may hold buffers in flight)
         self._lock = threading.Lock()  # publishers and subscribers call in from several threads
         self.sent = {"shared memory": 0, "bytes": 0}  # large payloads published: in buffers, as bytes
@@ -74,7 +75,12 @@ class SharedMemory:
             first = self.mode == "buffers" and not self._providers
             if first or (self.mode == "buffers" and len(data) > self.pool_bytes // 2 and wanted > self.pool_bytes):
                 self.pool_bytes = (self.pool_bytes or wanted) if first else wanted
-                self._providers.append(zenoh.shm.ShmProvider.default_backend(self.pool_bytes))
+                try:
+                    self._providers.append(zenoh.shm.ShmProvider.default_backend(self.pool_bytes))
+                except zenoh.ZError as exc:  # e.g. /dev/shm full, or a file size limit (ulimit -f)
+                    self.mode = "off"
+                    self.warn(f"shared memory: no pool of {self.pool_bytes >> 20} MiB ({exc}); large messages "
+                              "go as bytes")
             if self.mode == "buffers" and len(data) <= self.pool_bytes // 2:
                 try:  # never waits: a pool full after collecting and defragmenting sends the bytes instead
                     buffer = self._providers[-1].alloc(len(data), zenoh.shm.GarbageCollect(zenoh.shm.Defragment()))

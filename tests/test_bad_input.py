@@ -247,7 +247,6 @@ def test_garbage_on_every_topic_and_bad_frames_give_one_line_each_and_the_graph_
     lines = stage_lines(launch.stderr)
     got = Counter(lines)
     info = {("launcher", t) for p, t in lines if p == "launcher" and t.startswith(("graph listening on", "graph ready"))}
-    info |= {(p, t) for p, t in lines if t.startswith("large messages (")}  # each process's transport summary
     missing = expected - got
     extra = [(p, t) for p, t in got.elements() if (p, t) not in expected and (p, t) not in info]
     # Topics only other processes read (not in the table above): at most one line per fault and process.

@@ -155,12 +155,15 @@ def _file_size_limit(size: int):
 
 
 def test_a_disk_filling_mid_run_stops_the_graph_in_one_line_and_the_file_keeps_every_message_counted(tmp_path):
-    """The file may grow to 4 MiB (the disk is full after that): a few chunks of a 104-frame run's ~70 MB."""
+    """The file may grow to 4 MiB (the disk is full after that): a few chunks of a 104-frame run's ~70 MB.
+    The limit (RLIMIT_FSIZE) caps shared-memory segments as well, which a full disk does not: shared memory
+    is off here (test_a_graph_without_shared_memory_sends_its_large_messages_as_bytes covers that case)."""
     demo = ensure_demo()
     frames = many_demo_frames(tmp_path / "frames", 13)
     out = tmp_path / "run.mcap"
     done = moped("launch", "--listen", "tcp/127.0.0.1:0", "--json", "--source", f"images:{frames}", "--models",
-                 demo.models, *DEMO_CAMERA, "--record", out, preexec_fn=_file_size_limit(4 << 20), timeout=300)
+                 demo.models, *DEMO_CAMERA, "--record", out, "--shared-memory", "off",
+                 preexec_fn=_file_size_limit(4 << 20), timeout=300)
     error = one_error_line(done)
     kept = re.fullmatch(rf"moped: error: recording {re.escape(str(out))}: File too large; the file keeps the "
                         rf"first (\d+) messages", error)

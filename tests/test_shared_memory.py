@@ -2,6 +2,7 @@
 session without shared memory, and the graph's results identical in every mode (real processes, zenoh on
 loopback). Correctness only, never time: bench/bench_fullsize.py measures what it buys."""
 import hashlib
+import json
 import os
 
 from bench.bench_fullsize import Echoes, objects_by_image
@@ -72,3 +73,29 @@ def test_the_graph_gives_identical_results_with_shared_memory_buffers_zenoh_and_
     assert received == len(images)  # every frame through shared memory
     off = [w for w in ways["off"] if w.startswith("moped[extraction.")]
     assert len(off) == 2 and all("received 0 through shared memory" in w for w in off), ways["off"]
+
+
+def test_a_graph_without_shared_memory_sends_its_large_messages_as_bytes(tmp_path):
+    """Processes that cannot make a pool (here a file size limit, which caps shared-memory segments too;
+    /dev/shm full does the same) say so once each and send their large messages as bytes: the graph gives
+    the same results as with shared memory off."""
+    import resource
+    import signal
+    from test_refused_files import DEMO_CAMERA, moped
+
+    def no_segments():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))
+
+    demo = ensure_demo()
+    args = ("launch", "--listen", "tcp/127.0.0.1:0", "--json", "--source", f"images:{demo.images}", "--models",
+            demo.models, *DEMO_CAMERA, "--seed", "0")
+    limited = moped(*args, "--shared-memory", "buffers", preexec_fn=no_segments, timeout=300)
+    off = moped(*args, "--shared-memory", "off", timeout=300)
+    assert limited.returncode == off.returncode == 0, limited.stderr
+    def objects(done):
+        return {r["image"]: r["objects"] for r in map(json.loads, done.stdout.splitlines())}
+    assert objects(limited) == objects(off) and len(objects(off)) == len(list(demo.images.iterdir()))
+    warned = [line for line in limited.stderr.splitlines() if "shared memory: no pool" in line]
+    assert warned and all(line.endswith("large messages go as bytes") for line in warned), limited.stderr
+    assert len({line.split("]")[0] for line in warned}) == len(warned)  # once per process
