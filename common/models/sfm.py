@@ -390,6 +390,13 @@ def background_planes(xyz: np.ndarray, centres: np.ndarray, tolerance: float, se
     return planes
 
 
+def plane_basis(n: np.ndarray) -> np.ndarray:
+    """Two unit vectors (rows) spanning the plane with unit normal ``n``."""
+    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(n, e1)])
+
+
 def floor_plane(xyz: np.ndarray, plane: tuple[np.ndarray, float], object_points: np.ndarray,
                 tolerance: float) -> tuple[np.ndarray, float]:
     """``plane`` found again (``fit_plane``, a quarter of ``tolerance``) among its points within
@@ -398,12 +405,11 @@ def floor_plane(xyz: np.ndarray, plane: tuple[np.ndarray, float], object_points:
     of this and other objects, within the tolerance, lift and tilt a plane fitted to all of them
     (measured: 5 mm at a box), while the floor's own points agree closely."""
     n, d = plane
-    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    flat = np.column_stack([xyz @ e1, xyz @ np.cross(n, e1)]).astype(np.float32)
+    flat = (xyz @ plane_basis(n).T).astype(np.float32)
     hull = cv2.convexHull(flat[object_points])
-    outside = np.array([cv2.pointPolygonTest(hull, (float(u), float(v)), True) < -3 * tolerance for u, v in flat])
-    candidates = np.flatnonzero((np.abs(xyz @ n + d) < tolerance) & outside)
+    on = np.flatnonzero(np.abs(xyz @ n + d) < tolerance)
+    outside = [cv2.pointPolygonTest(hull, (float(u), float(v)), True) < -3 * tolerance for u, v in flat[on]]
+    candidates = on[np.array(outside, bool)]
     if len(candidates) < 30:
         return plane
     m, _, inliers = fit_plane(xyz[candidates], tolerance / 4, seed=0)  # the floor's own points agree closely
@@ -466,9 +472,7 @@ def object_axes(xyz: np.ndarray, down: np.ndarray, view: np.ndarray, quantile: f
     """Rows x, y, z of the object frame in world coordinates: y = ``down``; z along a side of the points'
     smallest footprint rectangle, the one nearest to the first photo's viewing direction ``view``."""
     y = down / np.linalg.norm(down)
-    e1 = np.cross(y, [1.0, 0, 0] if abs(y[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(y, e1)
+    e1, e2 = plane_basis(y)
     a = footprint_angle(np.column_stack([xyz @ e1, xyz @ e2]), quantile)
     side = np.cos(a) * e1 + np.sin(a) * e2
     candidates = [side, -side, np.cross(y, side), -np.cross(y, side)]
