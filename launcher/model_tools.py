@@ -56,7 +56,8 @@ def cmd_build_sfm(args) -> int:
     try:
         camera = load_camera(args.camera) if args.camera else (parse_intrinsics(args.intrinsics) if args.intrinsics
                                                                 else None)
-        result = build_sfm_model(args.photos, args.name, args.scale_length, args.marker, camera, args.masks)
+        result = build_sfm_model(args.photos, args.name, args.scale_length, args.marker, camera, args.masks,
+                                 scale_points=args.scale_points)
     except ValueError as exc:  # SfmError, CameraError, ImageError, or a COLMAP check on an unreadable photo
         fail(str(exc))
     report(result.model, write_native_model(result.model, args.out),
@@ -133,6 +134,10 @@ def add_model_commands(model: argparse._SubParsersAction, build: argparse._SubPa
                        help="true length of the object's longest bounding-box edge")
     scale.add_argument("--marker", metavar="DICT:SIDE",
                        help="ArUco markers beside the object, e.g. DICT_4X4_50:0.05 (black side in metres)")
+    scale.add_argument("--scale-points", metavar="PHOTO:X1,Y1:X2,Y2:METRES",
+                       help="two pixels on the object in one of the photos (as an image viewer shows them) and "
+                            "their true distance, e.g. photo_03.jpg:412,230:705,241:0.15 (say, the two ends of "
+                            "an edge seen square-on)")
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--camera", help="ROS camera_info YAML of the camera that took the photos (else EXIF "
                                       "or self-calibration)")

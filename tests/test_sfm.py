@@ -21,7 +21,7 @@ from common.detect.pipeline import Detector
 from common.scenes.render import Box, Cylinder, Placement, orbit_poses, render_objects, table_texture, tabletop_photo
 from common.detect.features import Features
 from common.models.sfm import (SfmError, background_planes, build_sfm_model, exif_focal_px, image_gradient,
-                               masked, outline_height)
+                               masked, outline_height, parse_scale_points_spec, picked_distance)
 from common.scenes.synthetic import background, card_texture
 from launcher.cli import main
 from test_builders import pose_errors, scene_poses
@@ -89,7 +89,7 @@ def built(tmp_path_factory):
     return {"box": (box, box_sfm, model_to_truth(box_sfm.poses, box_truth), build_box_model(faces, SIZE, "box")),
             "can": (can, can_sfm, model_to_truth(can_sfm.poses, can_truth),
                     build_cylinder_model(can.label, RADIUS, HEIGHT, "can")),
-            "messages": messages, "root": root}
+            "messages": messages, "root": root, "box_truth": box_truth}
 
 
 def test_every_photo_reconstructs_with_progress_shown(built):
@@ -242,3 +242,85 @@ def test_a_cans_top_is_found_from_its_outline_where_its_points_stop_short():
     bottom, _ = outline_height(views, xyz, np.eye(3), np.linspace(y.max(), y.max() + 0.03, 121))
     assert voted == 12
     assert abs(top + HEIGHT / 2) < 0.001 and abs(bottom - HEIGHT / 2) < 0.001, (top, bottom, y.min(), y.max())
+
+
+# the box's longest edge (0.16 m, along x): its top front one, from the top front left to the top front right corner
+TOP_FRONT_LEFT, TOP_FRONT_RIGHT = np.array([-0.08, -0.06, -0.04]), np.array([0.08, -0.06, -0.04])
+
+
+def pixel_of(point: np.ndarray, pose: tuple) -> tuple[int, int]:
+    """Where a point of the object frame lies in a photo taken from ``pose`` (R, t), in whole pixels, as
+    someone picking it in an image viewer would give it."""
+    p = CAMERA.K @ (pose[0] @ point + pose[1])
+    return tuple(int(v) for v in np.rint(p[:2] / p[2]))
+
+
+def true_reconstruction(truth: dict, leave_out: tuple = ()):
+    """A COLMAP reconstruction of the photos at their true poses, taken with CAMERA (no points: picking
+    uses the photos themselves)."""
+    import pycolmap
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=640, height=480, camera_id=1,
+                                                    params=[CAMERA.fx, CAMERA.fy, CAMERA.cx + 0.5, CAMERA.cy + 0.5]))
+    for i, (name, (R, t)) in enumerate(sorted(truth.items())):
+        if name not in leave_out:
+            rec.add_image_with_trivial_frame(pycolmap.Image(name=name, camera_id=1, image_id=i + 1),
+                                             pycolmap.Rigid3d(np.column_stack([R, t])))
+    return rec
+
+
+def test_picking_a_box_edges_ends_gives_its_length_within_1pct_at_the_true_poses(built):
+    """The depth of each picked pixel comes from the photos (plane sweep inside the object's box): the
+    ends of the box's top front edge, picked in three photos from 0, 36 and 84 degrees round, give 0.16 m."""
+    truth, box = built["box_truth"], (np.eye(3), -np.array(SIZE) / 2, np.array(SIZE) / 2)
+    rec = true_reconstruction(truth)
+    for name in ("photo_00.jpg", "photo_03.jpg", "photo_07.jpg"):
+        a, b = pixel_of(TOP_FRONT_LEFT, truth[name]), pixel_of(TOP_FRONT_RIGHT, truth[name])
+        distance = picked_distance(rec, built["root"] / "box", name, a, b, box)
+        assert distance == pytest.approx(0.16, rel=0.01), (name, a, b, distance)
+
+
+def test_cli_scale_points_give_the_box_within_2pct_and_show_records_them(built, tmp_path, capsys):
+    """``--scale-points``: the ends of the box's 0.16 m edge, picked in photo_00: the model's box is the
+    object's to 2% (its scale, then, too), and ``model show`` says how the scale was given."""
+    a, b = (pixel_of(p, built["box_truth"]["photo_00.jpg"]) for p in (TOP_FRONT_LEFT, TOP_FRONT_RIGHT))
+    spec = f"photo_00.jpg:{a[0]},{a[1]}:{b[0]},{b[1]}:0.16"
+    out = tmp_path / "models"
+    assert main(["model", "build", "sfm", str(built["root"] / "box"), "--name", "pts_box", "--out", str(out),
+                 "--scale-points", spec]) == 0
+    capsys.readouterr()
+    assert main(["model", "show", "pts_box", "--models", str(out), "--out", str(tmp_path / "show.png")]) == 0
+    line = capsys.readouterr().out
+    dims = sorted(float(v) for v in re.search(r"box ([\d.]+) x ([\d.]+) x ([\d.]+) m", line).groups())
+    assert np.allclose(dims, sorted(SIZE), rtol=0.02), line
+    assert f"from --scale-points photo_00.jpg: 0.160 m between ({a[0]},{a[1]}) and ({b[0]},{b[1]})" in line, line
+
+
+def test_scale_points_that_do_not_parse_or_miss_the_photos_are_refused_naming_them_before_reconstructing(built):
+    box_dir, messages = built["root"] / "box", []
+    for spec, says in (("photo_00.jpg:139,162:500:0.16", "expected PHOTO:X1,Y1:X2,Y2:METRES, e.g."),
+                       ("photo_00.jpg:139,162:500,162", "expected PHOTO:X1,Y1:X2,Y2:METRES, e.g."),
+                       ("photo_00.jpg:a,162:500,162:0.16", "expected PHOTO:X1,Y1:X2,Y2:METRES, e.g."),
+                       ("photo_00.jpg:139,162:500,162:-0.16", "the distance must be positive metres, got -0.16"),
+                       ("photo_00.jpg:139,162:139,162:0.16", "the two pixels are the same")):
+        with pytest.raises(SfmError) as error:
+            build_sfm_model(box_dir, "x", scale_points=spec, progress=messages.append)
+        assert f"--scale-points '{spec}': {says}" in str(error.value)
+    with pytest.raises(SfmError, match=r"--scale-points: nope\.jpg is not among the 30 photos in .*box"):
+        build_sfm_model(box_dir, "x", scale_points="nope.jpg:139,162:500,162:0.16", progress=messages.append)
+    with pytest.raises(SfmError, match=r"pixel \(700,162\) is outside photo_00\.jpg \(640 x 480 pixels"):
+        build_sfm_model(box_dir, "x", scale_points="photo_00.jpg:139,162:700,162:0.16", progress=messages.append)
+    assert messages == []  # refused before any photo was matched
+    assert parse_scale_points_spec("a:b.jpg:1.5,2:3,4:0.2").photo == "a:b.jpg"  # a name with a colon
+
+
+def test_a_pixel_off_the_object_or_a_photo_not_reconstructed_is_refused_naming_it(built):
+    truth, box = built["box_truth"], (np.eye(3), -np.array(SIZE) / 2, np.array(SIZE) / 2)
+    rec, photos = true_reconstruction(truth, leave_out=("photo_05.jpg",)), built["root"] / "box"
+    corner = pixel_of(TOP_FRONT_RIGHT, truth["photo_00.jpg"])
+    with pytest.raises(SfmError, match=r"--scale-points: pixel \(20,20\) in photo_00\.jpg is not on the object"):
+        picked_distance(rec, photos, "photo_00.jpg", (20, 20), corner, box)  # the backdrop, far from the box
+    with pytest.raises(SfmError, match=r"--scale-points: photo_05\.jpg is not among the reconstructed photos"):
+        picked_distance(rec, photos, "photo_05.jpg", (300, 200), (400, 200), box)
+    with pytest.raises(SfmError, match=r"pixel \(640,100\) in photo_00\.jpg is outside the photo"):
+        picked_distance(rec, photos, "photo_00.jpg", corner, (640, 100), box)

@@ -23,7 +23,9 @@ side), drops the background and puts the points in the object's frame, metric:
   a floor, its bottom) moved out to where the footprint's outline lies on an edge in the photos
   (``outline_height``: texture stops short of the rims, a plain top has no features), the bottom on the floor.
 - scale: ``scale_length`` is the true length of the longest bounding-box edge, or ArUco markers of known
-  side printed beside the object (triangulated from every photo that sees them).
+  side printed beside the object (triangulated from every photo that sees them), or two pixels picked on
+  the object in one photo and their true distance (``scale_points``: each put on its pixel's ray, inside the
+  object's box, at the depth where its surroundings look alike in the nearest other photos, ``picked_point``).
 """
 from __future__ import annotations
 
@@ -626,6 +628,195 @@ def marker_side_length(rec, photo_dir: Path, dictionary: int) -> float:
     return float(np.median(sides))
 
 
+SCALE_POINTS_FORM = ("PHOTO:X1,Y1:X2,Y2:METRES, e.g. photo_03.jpg:412,230:705,241:0.15 (two pixels in that photo, "
+                     "as an image viewer gives them, and their true distance in metres)")
+
+
+@dataclass(frozen=True)
+class ScalePoints:
+    """Two pixels (OpenCV's convention: x right, y down, pixel centres at whole numbers) picked on the object
+    in one photo, and their true distance in metres (``--scale-points``)."""
+    photo: str
+    a: tuple[float, float]
+    b: tuple[float, float]
+    metres: float
+
+    def describe(self) -> str:
+        """How the scale was given, for the model's ``source``."""
+        metres = f"{self.metres:.3f}" if float(f"{self.metres:.3f}") == self.metres else f"{self.metres:g}"
+        a, b = (",".join(f"{v:g}" for v in uv) for uv in (self.a, self.b))
+        return f"--scale-points {self.photo}: {metres} m between ({a}) and ({b})"
+
+
+def parse_scale_points_spec(spec: str) -> ScalePoints:
+    """``"photo_03.jpg:412,230:705,241:0.15"``: a photo's name, two of its pixels and their true distance
+    in metres (the photo's name may itself hold colons: the last three fields are the numbers)."""
+    fields = spec.rsplit(":", 3)
+    try:
+        if len(fields) != 4 or not fields[0].strip():
+            raise ValueError
+        photo = fields[0].strip()
+        a, b = (tuple(float(v) for v in f.split(",")) for f in fields[1:3])
+        metres = float(fields[3])
+        if len(a) != 2 or len(b) != 2 or not np.all(np.isfinite(a + b)) or not np.isfinite(metres):
+            raise ValueError
+    except ValueError:
+        raise SfmError(f"--scale-points '{spec}': expected {SCALE_POINTS_FORM}") from None
+    if metres <= 0:
+        raise SfmError(f"--scale-points '{spec}': the distance must be positive metres, got {fields[3].strip()}")
+    if a == b:
+        raise SfmError(f"--scale-points '{spec}': the two pixels are the same; pick two pixels apart on the object")
+    return ScalePoints(photo, a, b, metres)
+
+
+def check_scale_points(points: ScalePoints, photo_dir: Path, names: list[str]) -> None:
+    """Before reconstructing: the photo is in the folder and both pixels lie inside it (one-line SfmError)."""
+    if points.photo not in names:
+        raise SfmError(f"--scale-points: {points.photo} is not among the {len(names)} photos in {photo_dir} "
+                       f"({', '.join(names[:3])}{', ...' if len(names) > 3 else ''})")
+    h, w = to_gray(read_image(str(photo_dir / points.photo))).shape
+    for uv in (points.a, points.b):
+        if not (-0.5 <= uv[0] < w - 0.5 and -0.5 <= uv[1] < h - 0.5):
+            raise SfmError(f"--scale-points: pixel ({uv[0]:g},{uv[1]:g}) is outside {points.photo} "
+                           f"({w} x {h} pixels: x 0-{w - 1}, y 0-{h - 1})")
+
+
+def patch_offsets(radius: int, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """A square patch's pixel offsets (P, 2) and their Gaussian weights (P,), summing to 1."""
+    ys, xs = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+    weights = np.exp(-(xs ** 2 + ys ** 2) / (2.0 * sigma ** 2)).ravel()
+    return np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64), weights / weights.sum()
+
+
+def weighted_zncc(ref: np.ndarray, patches: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Weighted zero-mean normalised cross-correlation of a patch (P,) with each of ``patches`` (..., P):
+    1 alike, 0 unrelated (and 0 where either is plain); NaN pixels (outside a photo) make it NaN."""
+    def normalised(x):
+        d = x - (x * weights).sum(-1, keepdims=True)
+        norm = np.sqrt((d * d * weights).sum(-1, keepdims=True))
+        return np.where(norm > 1.0, d / np.maximum(norm, 1.0), 0.0)  # grey levels: under 1 is plain
+    score = (normalised(patches) * normalised(ref) * weights).sum(-1)
+    return np.where(np.isfinite(patches).all(-1), score, np.nan)
+
+
+def ray_span(origin: np.ndarray, direction: np.ndarray, box: tuple) -> tuple[float, float] | None:
+    """Where ``origin + s * direction`` lies inside the object's box (``axes``, ``lo``, ``hi``: the
+    reconstruction's points ``x`` have box coordinates ``axes @ x``), grown by 2% of its longest side."""
+    axes, lo, hi = box
+    grow = 0.02 * float(np.max(np.asarray(hi) - lo))
+    o, d = axes @ origin, axes @ direction
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s1, s2 = (lo - grow - o) / d, (hi + grow - o) / d
+    inside = (o >= lo - grow) & (o <= hi + grow)  # along an axis the ray runs parallel to
+    s1, s2 = np.where(d == 0, np.where(inside, -np.inf, np.inf), s1), np.where(d == 0, np.inf, s2)
+    near, far = float(np.max(np.minimum(s1, s2))), float(np.min(np.maximum(s1, s2)))
+    return (max(near, 1e-9), far) if near < far and far > 0 else None
+
+
+PICK_VIEWS, PICK_BEST, PICK_MIN_MATCH, PICK_MAX_ANGLE = 6, 4, 0.3, 40.0
+
+
+def picked_point(rec, gray: Callable[[str], np.ndarray], image, uv: tuple[float, float], box: tuple,
+                 radius: int = 7, sigma: float = 3.0, step: float = 0.5) -> np.ndarray:
+    """The point (reconstruction coordinates) of the object under pixel ``uv`` (OpenCV's convention) of a
+    registered photo: on that pixel's ray, at the depth inside the object's box (``ray_span``) where the
+    pixel's surroundings look most alike in the nearest other photos. A plane sweep: a Gaussian-weighted
+    15 x 15 patch, warped through planes facing the camera and tilted 40 degrees eight ways, scored by
+    ``weighted_zncc`` in the ``PICK_VIEWS`` photos taken 5-40 degrees away, at each depth the mean of the
+    ``PICK_BEST`` best (a photo where the point is hidden does not count); under ``PICK_MIN_MATCH`` it is
+    refused. Measured on the box test's reconstruction, the 262 pairs of box corners joined by an edge in
+    every photo that sees both: the median depth of the reconstructed points seen around each pixel (tried
+    first) answered 30 pairs (at a corner there are seldom 3 points within 40 px), 12% off at the median;
+    this sweep answers 220, 0.5% off at the median, and on the 103 edges seen square-on 0.3% (97% within 2%)."""
+    m = image.cam_from_world().matrix()
+    R, t, camera = m[:, :3], m[:, 3], rec.cameras[image.camera_id]
+    w, h = camera.width, camera.height
+    where = f"pixel ({uv[0]:g},{uv[1]:g}) in {image.name}"
+    if not (-0.5 <= uv[0] < w - 0.5 and -0.5 <= uv[1] < h - 0.5):
+        raise SfmError(f"--scale-points: {where} is outside the photo ({w} x {h} pixels)")
+    offsets, weights = patch_offsets(radius, sigma)
+    pixels = np.asarray(uv, np.float64) + np.vstack([[0.0, 0.0], offsets])
+    rays = np.asarray(camera.cam_ray_from_img(pixels + 0.5), np.float64)  # COLMAP: pixel centres at +0.5
+    rays = rays / rays[:, 2:]  # depth 1 along each
+    ray, rays = rays[0], rays[1:]
+    centre = -R.T @ t
+    span = ray_span(centre, R.T @ ray, box)
+    if span is None:
+        raise SfmError(f"--scale-points: {where} is not on the object: its ray misses the object's box")
+    axes, lo, hi = box
+    middle = axes.T @ ((np.asarray(lo) + hi) / 2)
+    others = []
+    for other in rec.images.values():
+        if other.has_pose and other.image_id != image.image_id:
+            o = other.cam_from_world().matrix()
+            u, v = centre - middle, -o[:, :3].T @ o[:, 3] - middle
+            angle = float(np.degrees(np.arccos(np.clip(u @ v / np.linalg.norm(u) / np.linalg.norm(v), -1, 1))))
+            if 5.0 < angle < PICK_MAX_ANGLE:
+                others.append((angle, other.name, o[:, :3] @ R.T, o[:, 3] - o[:, :3] @ R.T @ t,
+                               rec.cameras[other.camera_id]))
+    others = sorted(others, key=lambda x: x[0])[:PICK_VIEWS]
+    if len(others) < 2:
+        raise SfmError(f"--scale-points: fewer than 2 other photos see the object from within "
+                       f"{PICK_MAX_ANGLE:g} degrees of {image.name}: pick the pixels in another photo")
+    ref = cv2.getRectSubPix(gray(image.name), (2 * radius + 1, 2 * radius + 1),
+                            (float(uv[0]), float(uv[1]))).astype(np.float64).ravel()
+    ends = [np.asarray(cam.img_from_cam(np.array([Rr @ (ray * s) + tr for s in span])), np.float64)
+            for _, _, Rr, tr, cam in others]
+    count = int(np.clip(np.ceil(max(np.linalg.norm(e[0] - e[1]) for e in ends) / step), 8, 2000))
+    depths = 1.0 / np.linspace(1.0 / span[0], 1.0 / span[1], count)  # even steps along the other photos' lines
+    tilt = np.radians(40.0)
+    normals = [np.array([0.0, 0.0, -1.0])] + [np.array([np.sin(tilt) * np.cos(a), np.sin(tilt) * np.sin(a),
+                                                         -np.cos(tilt)]) for a in np.radians(np.arange(0, 360, 45))]
+    best = np.full(count, -np.inf)
+    for normal in normals:
+        along = (normal @ ray) / (rays @ normal)  # each patch pixel's depth on the plane, per unit depth
+        if np.any(along <= 0):
+            continue
+        scores = []
+        for _, name, Rr, tr, cam in others:
+            points = (depths[:, None, None] * (along[:, None] * rays)[None]) @ Rr.T + tr  # (D, P, 3)
+            front = points[..., 2] > 1e-9
+            uvs = np.asarray(cam.img_from_cam(np.where(front[..., None], points, [0.0, 0.0, 1.0]).reshape(-1, 3)),
+                             np.float64).reshape(count, -1, 2) - 0.5
+            uvs[~front] = -1e6
+            patches = cv2.remap(gray(name), uvs[..., 0].astype(np.float32), uvs[..., 1].astype(np.float32),
+                                cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+            scores.append(np.nan_to_num(weighted_zncc(ref, patches.astype(np.float64), weights), nan=-1.0))
+        scores = np.sort(np.array(scores), axis=0)[::-1][:PICK_BEST].mean(0)
+        best = np.maximum(best, scores)
+    k = int(np.argmax(best))
+    if best[k] < PICK_MIN_MATCH:
+        raise SfmError(f"--scale-points: {where} is not found on the object in the other photos (best match "
+                       f"{best[k]:.2f}, need {PICK_MIN_MATCH:g}): pick a sharp corner or a textured spot, "
+                       "not a plain area")
+    inverse = 1.0 / depths
+    if 0 < k < count - 1:  # a parabola through the best depth and its neighbours
+        a, b, c = best[k - 1:k + 2]
+        if a - 2 * b + c < 0:
+            inverse = inverse.copy()
+            inverse[k] += 0.5 * (a - c) / (a - 2 * b + c) * (inverse[k + 1] - inverse[k])
+    return R.T @ (ray / inverse[k] - t)
+
+
+def picked_distance(rec, photo_dir: str | Path, photo: str, uv_a: tuple[float, float], uv_b: tuple[float, float],
+                    box: tuple) -> float:
+    """The distance, in reconstruction units, between the object's points under two pixels of one
+    reconstructed photo (``picked_point``; ``box``: the object's box as ``ray_span`` takes it), or
+    SfmError naming the photo or the pixel that gives none."""
+    image = next((im for im in rec.images.values() if im.name == photo), None)
+    if image is None or not image.has_pose:
+        raise SfmError(f"--scale-points: {photo} is not among the reconstructed photos: pick the pixels in "
+                       "another photo")
+    grays: dict[str, np.ndarray] = {}
+
+    def gray(name: str) -> np.ndarray:
+        if name not in grays:
+            grays[name] = to_gray(read_image(str(Path(photo_dir) / name))).astype(np.float32)
+        return grays[name]
+    a, b = (picked_point(rec, gray, image, uv, box) for uv in (uv_a, uv_b))
+    return float(np.linalg.norm(a - b))
+
+
 def to_model_frame(poses: dict, xyz: np.ndarray, axes: np.ndarray, origin: np.ndarray, scale: float):
     """Points and camera poses moved from the reconstruction's world into the scaled object frame."""
     points = scale * (xyz - origin) @ axes.T
@@ -646,15 +837,20 @@ def reconstruction_camera(rec, given: Camera | None) -> Camera:
 def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None = None, marker: str | None = None,
                     camera: Camera | None = None, masks: str | Path | None = None,
                     options: SfmOptions = SfmOptions(),
-                    progress: Callable[[str], None] = stderr_progress) -> SfmResult:
+                    progress: Callable[[str], None] = stderr_progress,
+                    scale_points: str | None = None) -> SfmResult:
     """A model of the object in a folder of 20-60 photographs taken around it (see the module's notes);
-    ``camera``: the calibrated camera that took them all (else EXIF or self-calibration)."""
+    ``camera``: the calibrated camera that took them all (else EXIF or self-calibration). The scale: one
+    of ``scale_length`` (metres), ``marker`` (``parse_marker_spec``) and ``scale_points``
+    (``parse_scale_points_spec``)."""
     import pycolmap
-    if (scale_length is None) == (marker is None):
-        raise SfmError("give the scale: either the longest bounding-box edge's length or an ArUco marker spec")
+    if sum(v is not None for v in (scale_length, marker, scale_points)) != 1:
+        raise SfmError("give the scale: either the longest bounding-box edge's length, an ArUco marker spec "
+                       "or two pixels picked on the object and their distance")
     if scale_length is not None and scale_length <= 0:
         raise SfmError(f"scale length must be positive, got {scale_length}")
     dictionary, marker_side = parse_marker_spec(marker) if marker else (None, None)
+    picked = parse_scale_points_spec(scale_points) if scale_points is not None else None
     photo_dir = Path(photo_dir)
     masks = None if masks is None else Path(masks)
     if masks is not None and not masks.is_dir():
@@ -662,6 +858,8 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
     names = list_photos(photo_dir)
     if len(names) < 3:
         raise SfmError(f"{photo_dir}: {len(names)} photos, need at least 3 (20-60 around the object are best)")
+    if picked is not None:
+        check_scale_points(picked, photo_dir, names)
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 3  # COLMAP says nothing (but fatal errors): progress and errors come from here
     try:
@@ -708,8 +906,15 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
                  + f", from the outline in {voted} photos")
         lo, hi = np.r_[lo[0], top, lo[2]], np.r_[hi[0], bottom, hi[2]]
     origin = axes.T @ ((lo + hi) / 2)
-    scale = (scale_length / float(np.max(hi - lo)) if scale_length is not None
-             else marker_side / marker_side_length(rec, photo_dir, dictionary))
+    if scale_length is not None:
+        scale = scale_length / float(np.max(hi - lo))
+    elif picked is not None:
+        units = picked_distance(rec, photo_dir, picked.photo, picked.a, picked.b, (axes, lo, hi))
+        scale = picked.metres / units
+        progress(f"scale: the picked pixels' points are {units:.4g} reconstruction units apart, "
+                 f"{picked.metres:g} m")
+    else:
+        scale = marker_side / marker_side_length(rec, photo_dir, dictionary)
     points, moved = to_model_frame(poses, xyz, axes, origin, scale)
     points, desc = np.repeat(points, [len(d) for d in desc], axis=0), np.concatenate(desc)
     half = scale * (hi - lo) / 2
@@ -718,7 +923,7 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
     progress(f"cleaning: {len(xyz)} object points ({len(points)} descriptors) from {len(poses)} photos "
              f"({'floor removed' if plane else 'no floor found'}, {len(planes)} background planes), box {box} m")
     given = (f"--scale-length {scale_length:g} m, the box's longest edge" if scale_length is not None
-             else f"--marker {marker}")
+             else picked.describe() if picked is not None else f"--marker {marker}")
     source = (f"sfm: {len(poses)} of {len(names)} photos, focal {focal:.1f} px; scale {scale:.6g} m per "
               f"reconstruction unit from {given}; box {box} m")
     return SfmResult(Model(name, points, desc, np.stack([-half, half]), source), moved, focal, scale,
