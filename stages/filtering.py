@@ -1,7 +1,9 @@
-"""Stage 7, pose filtering: the fine hypotheses of a frame -> Detections."""
+"""Stage 7, pose filtering and verification: the fine hypotheses of a frame, with its matches and features
+-> Detections."""
 import time
 
 from common.detect.merging import filter_poses
+from common.detect.verification import verify_poses
 from common.wire.messages import Detections, stamp
 from common.detect.pipeline import to_detections
 from stages.node import Node, NodeSpec, PassCollector, stage_main
@@ -22,7 +24,9 @@ def run(spec: NodeSpec) -> None:
             start, plan, matches = time.time(), state["plan"], state["matches"].matches
             fine_ms, t0 = collector.pass_ms(state, start), time.perf_counter()
             final = filter_poses(matches, collector.hypotheses(state), camera.K, config.filter, corners)
-            objects = to_detections(db, matches, final, camera.K, config.fine.max_error_sq)
+            verified, final = verify_poses(state["matches"].features, db, matches, final, camera.K, config.fine,
+                                           config.verification, config.matching.same_point_m)
+            objects = to_detections(db, verified, final, camera.K, config.fine.max_error_sq)
             ms = (time.perf_counter() - t0) * 1000
             node.put(node.topics.detections, Detections(
                 msg.frame_id, state["matches"].name, objects,

@@ -28,7 +28,8 @@ def run(spec: NodeSpec) -> None:
             t0 = time.perf_counter()
             matches = match_features(msg.features, index)
             ms = (time.perf_counter() - t0) * 1000
-            node.put(node.topics.matches, MatchesMsg(msg.frame_id, msg.name, matches, {**msg.timings_ms, "match": ms},
+            node.put(node.topics.matches, MatchesMsg(msg.frame_id, msg.name, matches, msg.features,
+                                                     {**msg.timings_ms, "match": ms},
                                                      stamp(msg.stamps, "match", start), {**msg.by, "matching": process}))
 
 

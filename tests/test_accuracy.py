@@ -1,6 +1,8 @@
 """Accuracy on objects and views nobody tuned on (``bench.accuracy``): the issue's targets on one fixed
 held-out seed, and the pieces that make them: simulated views, SIFT's quarter-pixel bias (an option),
-a ratio test that knows repeats of a point, and a plane's mirror pose."""
+a ratio test that knows repeats of a point, a plane's mirror pose, and a pose's uncertainty."""
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -8,12 +10,13 @@ import pytest
 from bench.accuracy import HELD_OUT_FROM, is_held_out, run_world, targets
 from bench.scenes import card_face
 from common.models.builders import scaled_views, tilted_views, view_features
-from common.detect.config import DetectorConfig, ExtractionConfig, MatchingConfig, RansacConfig
+from common.detect.config import DetectorConfig, ExtractionConfig, MatchingConfig, RansacConfig, VerificationConfig
 from common.detect.features import Features, extract_features, to_gray
 from common.detect.geometry import project_points
-from common.detect.matching import MatchIndex, match_features
+from common.detect.matching import Matches, MatchIndex, match_features
 from common.models.database import Model, ModelDatabase
-from common.detect.pose import plane_ambiguity, refine_pose
+from common.detect.pose import Hypothesis, plane_ambiguity, pose_uncertainty, refine_pose
+from common.detect.verification import verify_poses
 
 HELD_OUT_SEED = HELD_OUT_FROM  # the first held-out seed, fixed before it was ever run
 CARDS_80 = "planar cards, at least 80 px wide, tilt up to 60 deg"
@@ -137,3 +140,91 @@ def test_a_distant_planes_mirror_pose_is_told_apart_only_when_perspective_shows_
     assert found[600][0] > 1000
     evidence, angle = found[50]
     assert evidence < DetectorConfig().fine.min_evidence and 50 < angle < 70
+
+
+def _can_patch(rng, count: int, radius: float = 0.035, height: float = 0.04, arc_deg: float = 70.0):
+    """``count`` points on the front of a can's side facing the camera (-z), spread over ``arc_deg``."""
+    a = np.radians(rng.uniform(-arc_deg / 2, arc_deg / 2, count))
+    return np.column_stack([radius * np.sin(a), rng.uniform(-height / 2, height / 2, count), -radius * np.cos(a)])
+
+
+def test_pose_uncertainty_predicts_the_spread_of_poses_fitted_to_noisy_points():
+    """15 points on a can's label 0.9 m away, 0.4 px noise, 300 draws, each pose fitted by LM: the spread of
+    the fitted positions and rotations along their worst directions is what ``pose_uncertainty`` predicts
+    from one draw's residuals, within 25%."""
+    K = np.array([[1100.0, 0, 640], [0, 1100.0, 360], [0, 0, 1]])
+    rng = np.random.default_rng(3)
+    xyz = _can_patch(rng, 15)
+    rvec, tvec = np.array([0.3, 0.2, 0.05]), np.array([0.05, -0.02, 0.9])
+    clean, _ = project_points(K, rvec, tvec, xyz)
+    fitted, predicted = [], []
+    for _ in range(300):
+        uv = clean + rng.normal(0, 0.4, clean.shape)
+        r, t = refine_pose(xyz, uv, K, rvec, tvec, 100)
+        fitted.append(np.concatenate([r, t]))
+        predicted.append(pose_uncertainty(xyz, uv, K, r, t))
+    fitted = np.array(fitted)
+    spread_t = np.sqrt(np.linalg.eigvalsh(np.cov(fitted[:, 3:].T))[-1])
+    spread_r = np.degrees(np.sqrt(np.linalg.eigvalsh(np.cov(fitted[:, :3].T))[-1]))
+    predicted_t, predicted_r = np.median(predicted, axis=0)
+    assert spread_t > 0.005  # a few centimetres free along the line of sight: worth predicting
+    assert 0.75 < predicted_t / spread_t < 1.25 and 0.75 < predicted_r / spread_r < 1.25
+
+
+def _label_scene(rng, count: int, distance: float, height: float = 0.04, arc: float = 70.0):
+    """A can label's ``count`` points with random descriptors, a database of it, and its keypoints seen
+    0.4 px off from ``distance`` m (descriptors a little noisy), plus as many keypoints of clutter."""
+    K = np.array([[1100.0, 0, 640], [0, 1100.0, 360], [0, 0, 1]])
+    xyz = _can_patch(rng, count, height=height, arc_deg=arc)
+    desc = rng.integers(0, 60, (count, 128)).astype(np.uint8)
+    db = ModelDatabase([Model("label", xyz, desc)])
+    rvec, tvec = np.array([0.3, 0.2, 0.05]), np.array([0.02, 0.01, distance])
+    uv, _ = project_points(K, rvec, tvec, xyz)
+    seen = np.clip(desc.astype(int) + rng.integers(-4, 5, desc.shape), 0, 255).astype(np.uint8)
+    clutter = uv + rng.uniform(-20, 20, uv.shape)
+    features = Features(np.concatenate([uv + rng.normal(0, 0.4, uv.shape), clutter]).astype(np.float32),
+                        np.concatenate([seen, rng.integers(0, 60, (count, 128)).astype(np.uint8)]))
+    return K, db, features, rvec, tvec
+
+
+def _matches_of(db: ModelDatabase, features: Features, pairs: np.ndarray) -> Matches:
+    """Matches of feature i to model point i for ``pairs`` (the label's keypoints come first)."""
+    return Matches(pairs, pairs, np.zeros(len(pairs), np.int32), features.xy[pairs], db.points[pairs])
+
+
+def test_guided_matching_takes_the_labels_unmatched_keypoints_and_no_clutter():
+    """A pose fitted to 12 of a label's 80 points 0.8 m away is millimetres off (mostly in depth):
+    verification projects the model and takes at least 60 of the other 68 keypoints (those no farther in
+    descriptor space than the 12 were) and none of the 80 keypoints of clutter placed among them; the
+    refitted pose is within 1 mm of the truth, a quarter of the first pose's error or less."""
+    K, db, features, rvec, tvec = _label_scene(np.random.default_rng(7), 80, 0.8)
+    matches = _matches_of(db, features, np.arange(12))
+    h = Hypothesis(0, *refine_pose(matches.xyz.astype(float), matches.xy.astype(float), K, rvec, tvec, 100),
+                   np.arange(12))
+    verified, kept = verify_poses(features, db, matches, [h], K, DetectorConfig().fine, VerificationConfig(),
+                                  MatchingConfig().same_point_m)
+    assert len(kept) == 1
+    taken = set(verified.query[kept[0].support].tolist())
+    assert taken <= set(range(80)) and set(range(12)) <= taken and len(taken) >= 72
+    before, after = np.linalg.norm(h.tvec - tvec), np.linalg.norm(kept[0].tvec - tvec)
+    assert after < 0.001 and after < before / 4
+
+
+def test_verification_drops_a_pose_its_points_leave_free_and_keeps_a_determined_one():
+    """A label seen by 60 points 0.5 m away is kept; 10 points on a 2 x 2 cm patch of it 1.5 m away fit a
+    pose too, whose depth they leave free by more than 2% of the distance: dropped by default, kept with
+    the check off (``verification.max_position_sigma=0``)."""
+    rng = np.random.default_rng(5)
+    config = VerificationConfig()
+    found = {}
+    for name, count, distance, height, arc in (("near", 60, 0.5, 0.04, 70.0), ("far", 10, 1.5, 0.02, 30.0)):
+        K, db, features, rvec, tvec = _label_scene(rng, count, distance, height, arc)
+        matches = _matches_of(db, features, np.arange(count))
+        r, t = refine_pose(matches.xyz.astype(float), matches.xy.astype(float), K, rvec, tvec, 100)
+        position, _ = pose_uncertainty(matches.xyz.astype(float), matches.xy.astype(float), K, r, t)
+        kept = [len(verify_poses(features, db, matches, [Hypothesis(0, r, t, np.arange(count))], K,
+                                 DetectorConfig().fine, c, MatchingConfig().same_point_m)[1])
+                for c in (config, dataclasses.replace(config, max_position_sigma=0))]
+        found[name] = (position / distance, kept)
+    assert found["near"][0] < config.max_position_sigma and found["near"][1] == [1, 1]
+    assert found["far"][0] > config.max_position_sigma and found["far"][1] == [0, 1]

@@ -21,7 +21,8 @@ SAMPLES = [
     FeaturesMsg(3, "a.jpg", Features(rng.random((5, 2), dtype=np.float32),
                                      rng.integers(0, 255, (5, 128), dtype=np.uint8)), {"extract": 1.5}),
     MatchesMsg(3, "a.jpg", Matches(np.arange(4, dtype=np.int32), np.arange(4, dtype=np.int64), np.zeros(4, np.int32),
-                                   rng.random((4, 2), dtype=np.float32), rng.random((4, 3), dtype=np.float32))),
+                                   rng.random((4, 2), dtype=np.float32), rng.random((4, 3), dtype=np.float32)),
+               Features(rng.random((4, 2), dtype=np.float32), rng.integers(0, 255, (4, 128), dtype=np.uint8))),
     Plan(3, "coarse", [0, 1], {"w0": [0], "w1": [1]}, {"cluster": 2.0}, sent_at=5.0),
     Work(3, "fine", 1, "w0", np.eye(3), {"iterations": 100}, 7,
          [Cluster(0, 2, np.arange(3, dtype=np.int64), rng.random((3, 2), dtype=np.float32),
@@ -65,16 +66,17 @@ def test_the_steps_own_types_travel_as_they_are():
 def test_unknown_schema_version_and_wrong_type_are_named():
     body = wire(SAMPLES[0])
     body["v"] = 99
-    with pytest.raises(MessageError, match=r"^topic moped/frames/0: moped/Frame schema version 99, this build reads 2$"):
+    with pytest.raises(MessageError,
+                       match=rf"^topic moped/frames/0: moped/Frame schema version 99, this build reads {SCHEMA_VERSION}$"):
         decode(msgpack.packb(body), "moped/frames/0")
     with pytest.raises(MessageError, match="expected Frame, got EndOfStream"):
         decode(encode(SAMPLES[7]), "moped/frames/0", expect=Frame)
 
 
 def test_a_message_of_the_previous_schema_version_is_refused_in_one_line():
-    old = msgpack.packb({"schema": "moped/SinkProgress", "v": 1, "next_frame": 3, "bogus": "x"})
-    with pytest.raises(MessageError, match=r"^topic moped/control/printed: moped/SinkProgress schema version 1, "
-                                           r"this build reads 2$"):
+    old = msgpack.packb({"schema": "moped/SinkProgress", "v": SCHEMA_VERSION - 1, "next_frame": 3, "bogus": "x"})
+    with pytest.raises(MessageError, match=rf"^topic moped/control/printed: moped/SinkProgress schema version "
+                                           rf"{SCHEMA_VERSION - 1}, this build reads {SCHEMA_VERSION}$"):
         decode(old, "moped/control/printed")
 
 

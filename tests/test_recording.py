@@ -281,10 +281,11 @@ def test_an_older_recording_with_json_views_stays_readable(tmp_path, capsys):
 
 
 def test_a_recording_of_the_previous_schema_version_is_refused_in_one_line(tmp_path, capsys):
-    """A recording whose messages are of schema version 1 (an older build's): ``--source mcap:`` and
-    ``moped replay`` refuse it in one line naming the file, the topic and the versions; replay sends nothing."""
+    """A recording whose messages are of the previous schema version (an older build's): ``--source mcap:``
+    and ``moped replay`` refuse it in one line naming the file, the topic and the versions; replay sends
+    nothing."""
     from mcap.writer import Writer
-    old = tmp_path / "v1.mcap"
+    old = tmp_path / "previous.mcap"
 
     def version_1(data: bytes) -> bytes:
         return msgpack.packb({**msgpack.unpackb(data), "v": SCHEMA_VERSION - 1}, use_bin_type=True)
@@ -295,7 +296,8 @@ def test_a_recording_of_the_previous_schema_version_is_refused_in_one_line(tmp_p
         for _ in copy_dataflow_messages(writer, version_1):
             pass
         writer.finish()
-    said = f"recording {old}: topic moped/frames/extraction: moped/Frame schema version 1, this build reads 2"
+    said = (f"recording {old}: topic moped/frames/extraction: moped/Frame schema version {SCHEMA_VERSION - 1}, "
+            f"this build reads {SCHEMA_VERSION}")
     with pytest.raises(SystemExit) as exc:
         main(["launch", "--listen", "tcp/127.0.0.1:0", "--source", f"mcap:{old}", "--models", "x", *DEMO_CAMERA])
     err = capsys.readouterr().err

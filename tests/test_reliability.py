@@ -24,6 +24,7 @@ import numpy as np
 import zenoh
 
 from common.detect.clustering import Cluster
+from common.detect.features import Features
 from common.detect.matching import Matches
 from common.detect.pipeline import Detection
 from common.wire.messages import Detections, EndOfStream, Frame, MatchesMsg, Work, encode
@@ -241,7 +242,8 @@ def test_forged_matches_and_far_future_detections_leave_memory_bounded_and_resul
         n = len(xy)
         spread = MatchesMsg(10**6, "spread", Matches(np.arange(n, dtype=np.int32), np.arange(n, dtype=np.int64),
                                                      np.zeros(n, np.int32), xy.astype(np.float32),
-                                                     np.zeros((n, 3), np.float32)))
+                                                     np.zeros((n, 3), np.float32)),
+                            Features(xy.astype(np.float32), np.zeros((n, 128), np.uint8)))
         planned = []
         session.declare_subscriber("moped/plan/coarse", lambda sample: planned.append(sample))
         put(session, "moped/matches", spread, graph.run_id, graph.database_hash)

@@ -151,6 +151,24 @@ class MergeConfig:
 
 
 @dataclass(frozen=True)
+class VerificationConfig:
+    """Verification of the final poses (``verification.verify_poses``).
+
+    With ``guided``, each pose takes the image keypoints inside its silhouette whose nearest model point
+    projecting within the fine pass's error bound passes the ratio test (``ratio``, on squared distances) against
+    the next different point there and is no farther in descriptor space than the pose's own matches; it
+    is then refitted. A pose is dropped when one standard deviation of its first-order covariance, in the
+    worst direction, exceeds ``max_position_sigma`` of its distance (a single camera measures depth
+    relative to it) or ``max_rotation_sigma_deg`` (``pose.pose_uncertainty``; 0 turns a bound off): the
+    object is there, but its points do not say where.
+    """
+    guided: bool = True
+    ratio: float = 0.8
+    max_position_sigma: float = 0.02
+    max_rotation_sigma_deg: float = 0.0
+
+
+@dataclass(frozen=True)
 class DetectorConfig:
     """All parameters of the seven steps, the RANSAC seed, and the threads the in-process pipeline
     spreads clusters over (the zenoh graph spreads them over worker processes instead)."""
@@ -164,6 +182,7 @@ class DetectorConfig:
         min_evidence=MIRROR_EVIDENCE))
     filter: MergeConfig = field(default_factory=lambda: MergeConfig(
         min_points=7, min_score=3.0, max_inside=0.5, min_coverage=0.02))
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
     seed: int = 0
     threads: int = 2
 

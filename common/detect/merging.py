@@ -83,12 +83,16 @@ def coverage(K: np.ndarray, h: Hypothesis, corners: np.ndarray, uv: np.ndarray) 
 def inside_silhouette(K: np.ndarray, h: Hypothesis, corners: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Which image points ``uv`` lie inside the hypothesis' silhouette."""
     hull = silhouette(K, h, corners)
+    out = np.zeros(len(uv), bool)
     if hull is None:
-        return np.zeros(len(uv), bool)
+        return out
+    lo, hi = hull.min(axis=0), hull.max(axis=0)
+    near = np.nonzero(np.all((uv >= lo) & (uv <= hi), axis=1))[0]  # the hull's bounding box first: cheap
     edges = np.roll(hull, -1, axis=0) - hull
-    rel = uv[:, None, :] - hull[None, :, :]
+    rel = uv[near, None, :] - hull[None, :, :]
     cross = edges[None, :, 0] * rel[:, :, 1] - edges[None, :, 1] * rel[:, :, 0]
-    return np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)
+    out[near] = np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)
+    return out
 
 
 def drop_explained(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray, corners: list[np.ndarray],

@@ -21,6 +21,7 @@ from common.detect.matching import MatchIndex, Matches, match_features
 from common.detect.merging import filter_poses, merge_clusters
 from common.models.database import ModelDatabase
 from common.detect.pose import Hypothesis, estimate_poses
+from common.detect.verification import verify_poses
 
 STEPS = ("extract", "match", "cluster", "coarse", "merge", "fine", "filter")
 
@@ -125,7 +126,9 @@ class Detector:
         fine = estimate_poses(merged, K, cfg.fine, cfg.seed, pass_index=1, pool=self.pool)
         lap("fine")
         final = filter_poses(matches, fine, K, cfg.filter, self.corners)
-        objects = to_detections(self.db, matches, final, K, cfg.fine.max_error_sq)
+        verified, final = verify_poses(features, self.db, matches, final, K, cfg.fine, cfg.verification,
+                                       cfg.matching.same_point_m)
+        objects = to_detections(self.db, verified, final, K, cfg.fine.max_error_sq)
         lap("filter")
         counts = {"features": len(features), "matches": len(matches),
                   "clustered": int(sum(c.size for c in clusters)), "clusters": len(clusters),

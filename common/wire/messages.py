@@ -35,7 +35,8 @@ from common.detect.matching import Matches
 from common.detect.pipeline import Detection
 from common.detect.pose import Hypothesis
 
-SCHEMA_VERSION = 2  # 2: the steps' dataclasses nested as they are; Plan.sizes, Hypotheses.compute_ms gone
+SCHEMA_VERSION = 3  # 2: the steps' dataclasses nested as they are; Plan.sizes, Hypotheses.compute_ms gone;
+                    # 3: MatchesMsg.features
 _DTYPES = {"uint8", "int32", "int64", "float32", "float64"}
 
 
@@ -76,10 +77,12 @@ class FeaturesMsg:
 
 @dataclass
 class MatchesMsg:
-    """A frame's correspondences with the model database."""
+    """A frame's correspondences with the model database, and its features (the filtering stage's guided
+    matching looks at all of them)."""
     frame_id: int
     name: str
     matches: Matches
+    features: Features
     timings_ms: dict[str, float] = field(default_factory=dict)
     stamps: dict = field(default_factory=dict)
     by: dict = field(default_factory=dict)  # stage -> the process (or, for a worker pass, the list) that ran it

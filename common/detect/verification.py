@@ -1,0 +1,118 @@
+"""The end of step 7, verification: each final pose looks for more of its object's points, is refitted on
+them, and is dropped when its points still leave it undetermined.
+
+Matching (step 2) tests every keypoint against the whole database; a small or distant object's keypoints
+often fail there (a near rival elsewhere in the database), and the few that pass fix its depth along the
+line of sight only to a few percent. Once a pose is known, the rivals that matter are few: guided matching
+(R. Hartley, A. Zisserman, "Multiple View Geometry", 2nd ed., section 11.3; ORB-SLAM's search by projection)
+projects the model under the pose and gives each image keypoint inside the object's silhouette the model
+point of nearest descriptor among those projecting within the fine pass's error bound, when it passes the ratio test
+against the next different point there and is no farther in descriptor space than the farthest match the
+pose was found with. The pose is then refitted on its old and new points (``pose.consensus_refine``, the fine
+pass's error bound), and kept when ``pose.pose_uncertainty`` leaves its position within
+``max_position_sigma`` of its distance and its rotation within ``max_rotation_sigma_deg``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from common.detect.config import RansacConfig, VerificationConfig
+from common.detect.features import Features
+from common.detect.geometry import project_points, reprojection_errors_sq
+from common.detect.matching import Matches
+from common.detect.pose import Hypothesis, consensus_refine, pose_uncertainty
+from common.models.database import ModelDatabase, normalized_descriptors
+
+PAIR_CHUNK = 65_536  # pairs whose descriptor distances are computed at once (65k x 128 floats: 32 MiB)
+
+
+def descriptor_distances_sq(a: np.ndarray, b: np.ndarray, rows_a: np.ndarray, rows_b: np.ndarray) -> np.ndarray:
+    """Squared distances between unit rows ``a[rows_a[i]]`` and ``b[rows_b[i]]``, pair by pair."""
+    out = np.empty(len(rows_a), np.float32)
+    for s in range(0, len(rows_a), PAIR_CHUNK):
+        ia, ib = rows_a[s:s + PAIR_CHUNK], rows_b[s:s + PAIR_CHUNK]
+        out[s:s + PAIR_CHUNK] = 2.0 - 2.0 * np.einsum("ij,ij->i", a[ia], b[ib])
+    return np.maximum(out, 0.0)
+
+
+def guided_matches(keypoints: cKDTree, unit: np.ndarray, db: ModelDatabase, h: Hypothesis, K: np.ndarray,
+                   matched: np.ndarray, max_distance_sq: float, radius: float, ratio: float,
+                   same_point_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Correspondences found by projecting model ``h.model`` under ``h``'s pose: (feature indices, database
+    rows). ``keypoints`` is the tree of the frame's keypoints, ``unit`` their descriptors as unit rows;
+    keypoints where ``matched`` is set are left out. A keypoint takes the model point of nearest descriptor
+    among those projecting within ``radius`` px, when its squared distance is at most ``max_distance_sq``
+    and ``ratio`` times that of the next point there more than ``same_point_m`` from it."""
+    none = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    start, stop = int(db.offsets[h.model]), int(db.offsets[h.model + 1])
+    uv, z = project_points(K, h.rvec, h.tvec, db.points[start:stop])
+    front = np.nonzero(z > 0)[0]
+    if len(front) == 0:
+        return none
+    pairs = keypoints.sparse_distance_matrix(cKDTree(uv[front]), radius, output_type="ndarray")
+    query = pairs["i"].astype(np.int64)
+    keep = ~matched[query]
+    query, row = query[keep], start + front[pairs["j"][keep].astype(np.int64)]
+    if len(query) == 0:
+        return none
+    dist = descriptor_distances_sq(unit, db.descriptors, query, row)
+    order = np.lexsort((row, dist, query))  # by keypoint, then distance (ties: lower row)
+    query, row, dist = query[order], row[order], dist[order]
+    first = np.r_[True, query[1:] != query[:-1]]
+    group = np.cumsum(first) - 1
+    best = np.nonzero(first)[0]
+    far = np.nonzero(np.sum((db.points[row] - db.points[row[best[group]]]) ** 2, axis=1) > same_point_m ** 2)[0]
+    groups, at = np.unique(group[far], return_index=True)  # each keypoint's nearest different point
+    second = np.full(len(best), np.inf, np.float32)
+    second[groups] = dist[far[at]]
+    ok = (dist[best] <= max_distance_sq) & (dist[best] <= ratio * second)
+    return query[best[ok]], row[best[ok]]
+
+
+def verify_poses(features: Features, db: ModelDatabase, matches: Matches, hypotheses: list[Hypothesis],
+                 K: np.ndarray, fine: RansacConfig,
+                 config: VerificationConfig, same_point_m: float) -> tuple[Matches, list[Hypothesis]]:
+    """Each final hypothesis with guided matches added (``guided_matches``; off when ``config.guided`` is
+    false), refitted, and kept when determined. Returns the frame's matches with the guided ones appended
+    (each hypothesis' ``support`` indexes them) and the kept hypotheses, in their order."""
+    extra: list[tuple[np.ndarray, np.ndarray]] = []
+    count = len(matches)
+    kept = []
+    if config.guided and hypotheses and len(features):
+        keypoints, unit = cKDTree(features.xy), normalized_descriptors(features.descriptors)
+    for h in hypotheses:
+        err = reprojection_errors_sq(K, h.rvec, h.tvec, matches.xyz[h.support], matches.xy[h.support])
+        inliers = h.support[err < fine.max_error_sq]
+        xyz, xy, support = matches.xyz[inliers], matches.xy[inliers], h.support
+        rvec, tvec = h.rvec, h.tvec
+        if config.guided and len(inliers):
+            own = descriptor_distances_sq(unit, db.descriptors, matches.query[inliers], matches.row[inliers])
+            matched = np.zeros(len(features), bool)
+            matched[matches.query[inliers]] = True
+            query, row = guided_matches(keypoints, unit, db, h, K, matched, float(own.max()),
+                                        float(np.sqrt(fine.max_error_sq)), config.ratio, same_point_m)
+            xyz = np.concatenate([xyz, db.points[row]]).astype(np.float64)
+            xy = np.concatenate([xy, features.xy[query]]).astype(np.float64)
+            refined = consensus_refine(xyz, xy, K, np.arange(len(xyz)), np.arange(len(inliers)), rvec, tvec, fine,
+                                       widths=())
+            if refined is None:
+                continue
+            rvec, tvec, consensus = refined
+            guided = consensus[consensus >= len(inliers)] - len(inliers)
+            extra.append((query[guided], row[guided]))
+            support = np.concatenate([h.support, count + np.arange(len(guided))])
+            count += len(guided)
+            xyz, xy = xyz[consensus], xy[consensus]
+        position, rotation = pose_uncertainty(np.asarray(xyz, np.float64), np.asarray(xy, np.float64), K, rvec, tvec)
+        if ((0 < config.max_position_sigma * float(np.linalg.norm(tvec)) < position)
+                or (0 < config.max_rotation_sigma_deg < rotation)):
+            continue
+        kept.append(Hypothesis(h.model, rvec, tvec, support, h.score))
+    if not extra:
+        return matches, kept
+    query = np.concatenate([matches.query] + [q for q, _ in extra])
+    row = np.concatenate([matches.row] + [r for _, r in extra])
+    return Matches(query, row, db.model_of_row[row].astype(matches.model.dtype),
+                   np.concatenate([matches.xy, features.xy[query[len(matches):]]]).astype(np.float32),
+                   np.concatenate([matches.xyz, db.points[row[len(matches):]]]).astype(np.float32)), kept
