@@ -2,7 +2,8 @@
 
     python -m bench.bench_detect [--repeats N]
 
-Reports plain OpenCV SIFT and ``extract_features`` against the full detect, timed interleaved per frame, the median of each step, and matching time and
+Reports plain OpenCV SIFT, ``extract_features`` and the full detect without its verification (``UNVERIFIED``)
+against the full detect, timed interleaved per frame, the median of each step, and matching time and
 detections for every matching mode on the same features (with the instances found: clearly visible ones
 and the original's detections, ``bench.paper.real_recall``). Writes bench/results/detect.md and
 bench/results/detect.png.
@@ -28,6 +29,7 @@ from bench.data import EXAMPLE, RESULTS, run_on_real_data, progress, pyplot
 from bench.paper import real_recall
 
 ORIGINAL_2_THREADS_S = 2.2  # the original C++ library on this kind of machine (data README)
+UNVERIFIED = {"verification.guided": False, "verification.max_position_sigma": 0}  # step 7 without verify_poses
 
 
 def median(values) -> float:
@@ -48,10 +50,11 @@ def run(repeats: int) -> str:
     images = {p.name: to_gray(read_image(str(p))) for p in sorted((EXAMPLE / "images").glob("*.jpg"))}
     config = DetectorConfig()
     detector = Detector(db, camera, config)
+    unverified = Detector(db, camera, config.with_overrides(UNVERIFIED))
     detector.detect(next(iter(images.values())))  # warm-up (SIFT and FLANN first-call costs)
 
     plain = cv2.SIFT_create()  # the floor of any SIFT pipeline: OpenCV's SIFT with its defaults
-    sift, extract, full, steps = [], [], [], collections.defaultdict(list)
+    sift, extract, full, bare, steps = [], [], [], [], collections.defaultdict(list)
     found = {}
     load_before = os.getloadavg()[0]
     for r in range(repeats):
@@ -63,6 +66,9 @@ def run(repeats: int) -> str:
             t0 = time.perf_counter()
             extract_features(gray, config.extraction, camera)
             extract.append((time.perf_counter() - t0) * 1000)
+            t0 = time.perf_counter()
+            unverified.detect(gray)
+            bare.append((time.perf_counter() - t0) * 1000)
             t0 = time.perf_counter()
             result = detector.detect(gray)
             full.append((time.perf_counter() - t0) * 1000)
@@ -91,7 +97,7 @@ def run(repeats: int) -> str:
             same += sorted(o.model for o in detected[name]) == found[name]
         modes[mode] = (median(times), statistics.mean(counts), same, real_recall(detected))
 
-    sift_ms, extract_ms, full_ms = median(sift), median(extract), median(full)
+    sift_ms, extract_ms, full_ms, bare_ms = median(sift), median(extract), median(full), median(bare)
     lines = [
         "# In-process detect on the real MOPED frames",
         "",
@@ -104,12 +110,15 @@ def run(repeats: int) -> str:
         "|---|---|",
         f"| plain OpenCV SIFT (`cv2.SIFT_create().detectAndCompute(gray, None)`) | {sift_ms:.1f} |",
         f"| `extract_features` (SIFT, keypoints to arrays, undistortion) | {extract_ms:.1f} |",
+        f"| full detect without verification (`{' '.join(f'{k}={v}' for k, v in UNVERIFIED.items())}`) | "
+        f"{bare_ms:.1f} |",
         f"| full detect (7 steps) | {full_ms:.1f} |",
         *[f"| step: {s} | {median(steps[s]):.1f} |" for s in STEPS],
         "",
         f"Full detect / plain OpenCV SIFT: **{full_ms / sift_ms:.2f}x** (target <= 1.5x); full detect / "
         f"`extract_features`: {full_ms / extract_ms:.2f}x; `extract_features` / plain SIFT: "
-        f"{extract_ms / sift_ms:.2f}x. Each frame is timed three ways in turn, in one run. "
+        f"{extract_ms / sift_ms:.2f}x; full detect / detect without verification: {full_ms / bare_ms:.3f}x. "
+        f"Each frame is timed four ways in turn, in one run. "
         f"Original C++ MOPED, 2 threads, same machine kind: {ORIGINAL_2_THREADS_S * 1000:.0f} ms per frame: "
         f"this is **{ORIGINAL_2_THREADS_S * 1000 / full_ms:.1f}x** faster (target >= 8x).",
         "",

@@ -211,9 +211,10 @@ def test_guided_matching_takes_the_labels_unmatched_keypoints_and_no_clutter():
 
 
 def test_verification_drops_a_pose_its_points_leave_free_and_keeps_a_determined_one():
-    """A label seen by 60 points 0.5 m away is kept; 10 points on a 2 x 2 cm patch of it 1.5 m away fit a
-    pose too, whose depth they leave free by more than 2% of the distance: dropped by default, kept with
-    the check off (``verification.max_position_sigma=0``)."""
+    """A label seen by 60 points 0.5 m away is kept as it is (determined within ``guided_above``: no guided
+    matching, no refit); 10 points on a 2 x 2 cm patch of it 1.5 m away fit a pose too, whose depth they
+    leave free by more than 2% of the distance: dropped by default, kept with the check off
+    (``verification.max_position_sigma=0``)."""
     rng = np.random.default_rng(5)
     config = VerificationConfig()
     found = {}
@@ -222,9 +223,10 @@ def test_verification_drops_a_pose_its_points_leave_free_and_keeps_a_determined_
         matches = _matches_of(db, features, np.arange(count))
         r, t = refine_pose(matches.xyz.astype(float), matches.xy.astype(float), K, rvec, tvec, 100)
         position, _ = pose_uncertainty(matches.xyz.astype(float), matches.xy.astype(float), K, r, t)
-        kept = [len(verify_poses(features, db, matches, [Hypothesis(0, r, t, np.arange(count))], K,
-                                 DetectorConfig().fine, c, MatchingConfig().same_point_m)[1])
-                for c in (config, dataclasses.replace(config, max_position_sigma=0))]
-        found[name] = (position / distance, kept)
-    assert found["near"][0] < config.max_position_sigma and found["near"][1] == [1, 1]
+        verified = [verify_poses(features, db, matches, [Hypothesis(0, r, t, np.arange(count))], K,
+                                 DetectorConfig().fine, c, MatchingConfig().same_point_m)[1]
+                    for c in (config, dataclasses.replace(config, max_position_sigma=0))]
+        found[name] = (position / distance, [len(v) for v in verified], verified[1][0].tvec - t)
+    assert found["near"][0] < config.guided_above and found["near"][1] == [1, 1]
+    assert np.array_equal(found["near"][2], np.zeros(3))
     assert found["far"][0] > config.max_position_sigma and found["far"][1] == [0, 1]

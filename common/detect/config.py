@@ -154,18 +154,19 @@ class MergeConfig:
 class VerificationConfig:
     """Verification of the final poses (``verification.verify_poses``).
 
-    With ``guided``, each pose takes the image keypoints inside its silhouette whose nearest model point
-    projecting within the fine pass's error bound passes the ratio test (``ratio``, on squared distances) against
-    the next different point there and is no farther in descriptor space than the pose's own matches; it
-    is then refitted. A pose is dropped when one standard deviation of its first-order covariance, in the
-    worst direction, exceeds ``max_position_sigma`` of its distance (a single camera measures depth
-    relative to it) or ``max_rotation_sigma_deg`` (``pose.pose_uncertainty``; 0 turns a bound off): the
-    object is there, but its points do not say where.
+    With ``guided``, each pose whose own inliers leave its position freer than ``guided_above`` of its
+    distance (one standard deviation, as below) takes the image keypoints whose nearest model point (in
+    descriptor space) projecting within the fine pass's error bound passes the ratio test (``ratio``, on
+    squared distances) against the next different point there and is no farther in descriptor space than
+    the pose's own matches; it is then refitted. A pose is dropped when one standard deviation of its position's first-order
+    covariance, in the worst direction, exceeds ``max_position_sigma`` of its distance (a single camera
+    measures depth relative to it; ``pose.pose_uncertainty``; 0 turns this off): the object is there, but
+    its points do not say where.
     """
     guided: bool = True
+    guided_above: float = 0.005
     ratio: float = 0.8
     max_position_sigma: float = 0.02
-    max_rotation_sigma_deg: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -5,12 +5,11 @@ Matching (step 2) tests every keypoint against the whole database; a small or di
 often fail there (a near rival elsewhere in the database), and the few that pass fix its depth along the
 line of sight only to a few percent. Once a pose is known, the rivals that matter are few: guided matching
 (R. Hartley, A. Zisserman, "Multiple View Geometry", 2nd ed., section 11.3; ORB-SLAM's search by projection)
-projects the model under the pose and gives each image keypoint inside the object's silhouette the model
-point of nearest descriptor among those projecting within the fine pass's error bound, when it passes the ratio test
-against the next different point there and is no farther in descriptor space than the farthest match the
-pose was found with. The pose is then refitted on its old and new points (``pose.consensus_refine``, the fine
-pass's error bound), and kept when ``pose.pose_uncertainty`` leaves its position within
-``max_position_sigma`` of its distance and its rotation within ``max_rotation_sigma_deg``.
+projects the model under the pose and gives each image keypoint the model point of nearest descriptor among
+those projecting within the fine pass's error bound of it, when it passes the ratio test against the next
+different point there and is no farther in descriptor space than the farthest match the pose was found
+with. The pose is then refitted on its old and new points (``pose.consensus_refine``, the same bound), and
+kept when ``pose.pose_uncertainty`` leaves its position within ``max_position_sigma`` of its distance.
 """
 from __future__ import annotations
 
@@ -70,49 +69,75 @@ def guided_matches(keypoints: cKDTree, unit: np.ndarray, db: ModelDatabase, h: H
     return query[best[ok]], row[best[ok]]
 
 
+def verify_pose(h: Hypothesis, features: Features, frame: "GuidedSearch", db: ModelDatabase, matches: Matches,
+                K: np.ndarray, fine: RansacConfig, config: VerificationConfig,
+                same_point_m: float) -> tuple[Hypothesis, np.ndarray, np.ndarray] | None:
+    """One hypothesis verified (``verify_poses``): (the refitted hypothesis, its guided matches' feature
+    indices and database rows), or None when it is dropped. The hypothesis' support is its own matches.
+    Only a pose its own inliers leave freer than ``config.guided_above`` of its distance looks for more
+    points: one determined better than that moves within its noise (and costs 1-2 ms a pose)."""
+    err = reprojection_errors_sq(K, h.rvec, h.tvec, matches.xyz[h.support], matches.xy[h.support])
+    inliers = h.support[err < fine.max_error_sq]
+    xyz, xy = matches.xyz[inliers].astype(np.float64), matches.xy[inliers].astype(np.float64)
+    rvec, tvec = h.rvec, h.tvec
+    query = row = np.zeros(0, np.int64)
+    position, _ = pose_uncertainty(xyz, xy, K, rvec, tvec)
+    if config.guided and len(inliers) and position > config.guided_above * float(np.linalg.norm(tvec)):
+        keypoints, unit = frame.get()
+        own = descriptor_distances_sq(unit, db.descriptors, matches.query[inliers], matches.row[inliers])
+        matched = np.zeros(len(features), bool)
+        matched[matches.query[inliers]] = True
+        query, row = guided_matches(keypoints, unit, db, h, K, matched, float(own.max()),
+                                    float(np.sqrt(fine.max_error_sq)), config.ratio, same_point_m)
+        xyz = np.concatenate([xyz, db.points[row]]).astype(np.float64)
+        xy = np.concatenate([xy, features.xy[query]]).astype(np.float64)
+        everything = np.arange(len(xyz))  # all within the bound already: one LM, then the consensus
+        refined = consensus_refine(xyz, xy, K, everything, everything, rvec, tvec, fine, widths=(), rounds=1)
+        if refined is None:
+            return None
+        rvec, tvec, consensus = refined
+        guided = consensus[consensus >= len(inliers)] - len(inliers)
+        query, row, xyz, xy = query[guided], row[guided], xyz[consensus], xy[consensus]
+        position, _ = pose_uncertainty(xyz, xy, K, rvec, tvec)
+    if 0 < config.max_position_sigma * float(np.linalg.norm(tvec)) < position:
+        return None
+    return Hypothesis(h.model, rvec, tvec, h.support, h.score), query, row
+
+
+class GuidedSearch:
+    """The frame's keypoint tree and unit descriptors, made on first use (most frames need neither)."""
+
+    def __init__(self, features: Features):
+        self.features, self._made = features, None
+
+    def get(self) -> tuple[cKDTree, np.ndarray]:
+        if self._made is None:
+            self._made = cKDTree(self.features.xy), normalized_descriptors(self.features.descriptors)
+        return self._made
+
+
 def verify_poses(features: Features, db: ModelDatabase, matches: Matches, hypotheses: list[Hypothesis],
-                 K: np.ndarray, fine: RansacConfig,
-                 config: VerificationConfig, same_point_m: float) -> tuple[Matches, list[Hypothesis]]:
+                 K: np.ndarray, fine: RansacConfig, config: VerificationConfig,
+                 same_point_m: float) -> tuple[Matches, list[Hypothesis]]:
     """Each final hypothesis with guided matches added (``guided_matches``; off when ``config.guided`` is
-    false), refitted, and kept when determined. Returns the frame's matches with the guided ones appended
-    (each hypothesis' ``support`` indexes them) and the kept hypotheses, in their order."""
-    extra: list[tuple[np.ndarray, np.ndarray]] = []
-    count = len(matches)
-    kept = []
-    if config.guided and hypotheses and len(features):
-        keypoints, unit = cKDTree(features.xy), normalized_descriptors(features.descriptors)
-    for h in hypotheses:
-        err = reprojection_errors_sq(K, h.rvec, h.tvec, matches.xyz[h.support], matches.xy[h.support])
-        inliers = h.support[err < fine.max_error_sq]
-        xyz, xy, support = matches.xyz[inliers], matches.xy[inliers], h.support
-        rvec, tvec = h.rvec, h.tvec
-        if config.guided and len(inliers):
-            own = descriptor_distances_sq(unit, db.descriptors, matches.query[inliers], matches.row[inliers])
-            matched = np.zeros(len(features), bool)
-            matched[matches.query[inliers]] = True
-            query, row = guided_matches(keypoints, unit, db, h, K, matched, float(own.max()),
-                                        float(np.sqrt(fine.max_error_sq)), config.ratio, same_point_m)
-            xyz = np.concatenate([xyz, db.points[row]]).astype(np.float64)
-            xy = np.concatenate([xy, features.xy[query]]).astype(np.float64)
-            refined = consensus_refine(xyz, xy, K, np.arange(len(xyz)), np.arange(len(inliers)), rvec, tvec, fine,
-                                       widths=())
-            if refined is None:
-                continue
-            rvec, tvec, consensus = refined
-            guided = consensus[consensus >= len(inliers)] - len(inliers)
-            extra.append((query[guided], row[guided]))
-            support = np.concatenate([h.support, count + np.arange(len(guided))])
-            count += len(guided)
-            xyz, xy = xyz[consensus], xy[consensus]
-        position, rotation = pose_uncertainty(np.asarray(xyz, np.float64), np.asarray(xy, np.float64), K, rvec, tvec)
-        if ((0 < config.max_position_sigma * float(np.linalg.norm(tvec)) < position)
-                or (0 < config.max_rotation_sigma_deg < rotation)):
+    false), refitted, and kept when determined (``verify_pose``). Returns the frame's matches with the guided
+    ones appended (each kept hypothesis' ``support`` indexes them) and the kept hypotheses, in their order.
+    (A thread pool over the hypotheses was measured no faster: most of the work holds the GIL.)"""
+    args = (features, GuidedSearch(features), db, matches, K, fine, config, same_point_m)
+    kept, queries, rows, count = [], [matches.query], [matches.row], len(matches)
+    for result in (verify_pose(h, *args) for h in hypotheses):
+        if result is None:
             continue
-        kept.append(Hypothesis(h.model, rvec, tvec, support, h.score))
-    if not extra:
+        h, query, row = result
+        h.support = np.concatenate([h.support, count + np.arange(len(query))])
+        kept.append(h)
+        queries.append(query)
+        rows.append(row)
+        count += len(query)
+    if count == len(matches):
         return matches, kept
-    query = np.concatenate([matches.query] + [q for q, _ in extra])
-    row = np.concatenate([matches.row] + [r for _, r in extra])
+    query, row = np.concatenate(queries), np.concatenate(rows)
+    added = slice(len(matches), None)
     return Matches(query, row, db.model_of_row[row].astype(matches.model.dtype),
-                   np.concatenate([matches.xy, features.xy[query[len(matches):]]]).astype(np.float32),
-                   np.concatenate([matches.xyz, db.points[row[len(matches):]]]).astype(np.float32)), kept
+                   np.concatenate([matches.xy, features.xy[query[added]]]).astype(np.float32),
+                   np.concatenate([matches.xyz, db.points[row[added]]]).astype(np.float32)), kept
