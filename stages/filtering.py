@@ -2,10 +2,8 @@
 -> Detections."""
 import time
 
-from common.detect.merging import filter_poses
-from common.detect.verification import verify_poses
 from common.wire.messages import Detections, stamp
-from common.detect.pipeline import to_detections
+from common.detect.pipeline import final_objects
 from stages.node import Node, NodeSpec, PassCollector, stage_main
 
 
@@ -23,10 +21,8 @@ def run(spec: NodeSpec) -> None:
                 continue
             start, plan, matches = time.time(), state["plan"], state["matches"].matches
             fine_ms, t0 = collector.pass_ms(state, start), time.perf_counter()
-            final = filter_poses(matches, collector.hypotheses(state), camera.K, config.filter, corners)
-            verified, final = verify_poses(state["matches"].features, db, matches, final, camera.K, config.fine,
-                                           config.verification, config.matching.same_point_m)
-            objects = to_detections(db, verified, final, camera.K, config.fine.max_error_sq)
+            objects = final_objects(db, state["matches"].features, matches, collector.hypotheses(state), camera.K,
+                                    config, corners)
             ms = (time.perf_counter() - t0) * 1000
             node.put(node.topics.detections, Detections(
                 msg.frame_id, state["matches"].name, objects,

@@ -15,7 +15,7 @@ import numpy as np
 from common.detect.camera import Camera
 from common.detect.clustering import cluster_matches
 from common.detect.config import DetectorConfig
-from common.detect.features import extract_features, to_gray
+from common.detect.features import Features, extract_features, to_gray
 from common.detect.geometry import matrix_to_quaternion, reprojection_errors_sq, rvec_to_matrix
 from common.detect.matching import MatchIndex, Matches, match_features
 from common.detect.merging import filter_poses, merge_clusters
@@ -90,6 +90,16 @@ def to_detections(db: ModelDatabase, matches: Matches, hypotheses: list[Hypothes
     return name_detections(db.names, matches, hypotheses, K, inlier_error_sq)
 
 
+def final_objects(db: ModelDatabase, features: Features, matches: Matches, fine: list[Hypothesis],
+                  K: np.ndarray, config: DetectorConfig, corners: list[np.ndarray]) -> list[Detection]:
+    """Step 7 on the fine pass's hypotheses: ``filter_poses``, then ``verify_poses``, as detections (the
+    in-process pipeline and the filtering stage both end a frame here)."""
+    final = filter_poses(matches, fine, K, config.filter, corners)
+    verified, final = verify_poses(features, db, matches, final, K, config.fine, config.verification,
+                                   config.matching.same_point_m)
+    return to_detections(db, verified, final, K, config.fine.max_error_sq)
+
+
 class Detector:
     """Recognition and pose estimation of every instance of the database's models in an image."""
 
@@ -125,10 +135,7 @@ class Detector:
         lap("merge")
         fine = estimate_poses(merged, K, cfg.fine, cfg.seed, pass_index=1, pool=self.pool)
         lap("fine")
-        final = filter_poses(matches, fine, K, cfg.filter, self.corners)
-        verified, final = verify_poses(features, self.db, matches, final, K, cfg.fine, cfg.verification,
-                                       cfg.matching.same_point_m)
-        objects = to_detections(self.db, verified, final, K, cfg.fine.max_error_sq)
+        objects = final_objects(self.db, features, matches, fine, K, cfg, self.corners)
         lap("filter")
         counts = {"features": len(features), "matches": len(matches),
                   "clustered": int(sum(c.size for c in clusters)), "clusters": len(clusters),

@@ -69,7 +69,7 @@ def guided_matches(keypoints: cKDTree, unit: np.ndarray, db: ModelDatabase, h: H
     return query[best[ok]], row[best[ok]]
 
 
-def verify_pose(h: Hypothesis, features: Features, frame: "GuidedSearch", db: ModelDatabase, matches: Matches,
+def verify_pose(h: Hypothesis, frame: "GuidedSearch", db: ModelDatabase, matches: Matches,
                 K: np.ndarray, fine: RansacConfig, config: VerificationConfig,
                 same_point_m: float) -> tuple[Hypothesis, np.ndarray, np.ndarray] | None:
     """One hypothesis verified (``verify_poses``): (the refitted hypothesis, its guided matches' feature
@@ -83,7 +83,7 @@ def verify_pose(h: Hypothesis, features: Features, frame: "GuidedSearch", db: Mo
     query = row = np.zeros(0, np.int64)
     position, _ = pose_uncertainty(xyz, xy, K, rvec, tvec)
     if config.guided and len(inliers) and position > config.guided_above * float(np.linalg.norm(tvec)):
-        keypoints, unit = frame.get()
+        features, (keypoints, unit) = frame.features, frame.get()
         own = descriptor_distances_sq(unit, db.descriptors, matches.query[inliers], matches.row[inliers])
         matched = np.zeros(len(features), bool)
         matched[matches.query[inliers]] = True
@@ -123,7 +123,7 @@ def verify_poses(features: Features, db: ModelDatabase, matches: Matches, hypoth
     false), refitted, and kept when determined (``verify_pose``). Returns the frame's matches with the guided
     ones appended (each kept hypothesis' ``support`` indexes them) and the kept hypotheses, in their order.
     (A thread pool over the hypotheses was measured no faster: most of the work holds the GIL.)"""
-    args = (features, GuidedSearch(features), db, matches, K, fine, config, same_point_m)
+    args = (GuidedSearch(features), db, matches, K, fine, config, same_point_m)
     kept, queries, rows, count = [], [matches.query], [matches.row], len(matches)
     for result in (verify_pose(h, *args) for h in hypotheses):
         if result is None:
