@@ -57,6 +57,7 @@ class Sizes:
     scale_resolution: tuple = (1400, 1050)
     zoom_distances: list = field(default_factory=lambda: [1.1, 1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3])
     zoom_resolution: tuple = (1400, 1050)
+    zoom_models: int = 80     # the board's faces (160 cards: each face 160 / zoom_models times)
     movie_resolution: tuple = (1280, 720)
     movie_frames: int = 300
     movie_db: int = 60
@@ -191,16 +192,16 @@ def bench_zoom(sz: Sizes, emit) -> dict:
     """Fig. 14 and Table I: the board from far to near, with SIFT and with the binary detectors."""
     size = sz.zoom_resolution
     camera = camera_for(size)
-    db = card_database(80, ZOOM_CARD_WIDTH)
+    db = card_database(sz.zoom_models, ZOOM_CARD_WIDTH)
     detectors = {"sift": Detector(db, camera)}
-    faces = [(f"card{s:04d}", card_face(s), ZOOM_CARD_WIDTH) for s in range(80)]
+    faces = [(f"card{s:04d}", card_face(s), ZOOM_CARD_WIDTH) for s in range(sz.zoom_models)]
     for kind in ("orb", "akaze"):
         progress(f"zoom: building the {kind} database")
         detectors[kind] = BinaryDetector(kind, faces, camera)
     rows = []
     for i, distance in enumerate(sz.zoom_distances):
         progress(f"zoom {distance * 1000:.0f} mm")
-        frame = render(zoom_cards(distance), camera, 900 + i)
+        frame = render(zoom_cards(distance, sz.zoom_models), camera, 900 + i)
         in_view = sum(t.visible > 0 for t in frame.truth)
         for kind, detector in detectors.items():
             if i == 0:
@@ -209,7 +210,7 @@ def bench_zoom(sz: Sizes, emit) -> dict:
             s = score(result.objects, frame.truth)
             db_features = len(db.descriptors) if kind == "sift" else detector.features
             row = {"benchmark": "zoom", "detector": kind, "mode": "moped" if kind == "sift" else "lsh 2-NN",
-                   "db_models": 80, "db_features": db_features, "resolution": res_name(size),
+                   "db_models": sz.zoom_models, "db_features": db_features, "resolution": res_name(size),
                    "distance_mm": round(distance * 1000), "in_view": in_view, "features": result.counts["features"],
                    "extract_ms": result.timings_ms["extract"], "match_ms": result.timings_ms.get("match", 0.0),
                    "latency_ms": result.latency_ms, "steps_ms": result.timings_ms, **s.summary()}

@@ -133,7 +133,8 @@ def _section_zoom(s: dict) -> list[str]:
     rows = s["rows"]
     sift = [r for r in rows if r["detector"] == "sift"]
     lines = ["## Zoom benchmark (Fig. 14, Table I)", "",
-             f"A 16 x 10 board of 160 cards (80 models, twice each, 72 mm wide) seen by a 60-degree camera at "
+             f"A 16 x 10 board of 160 cards ({sift[0]['db_models']} models, each {160 // sift[0]['db_models']} times, "
+             f"72 mm wide) seen by a 60-degree camera at "
              f"{sift[0]['resolution']}, tilted 8 degrees; default configuration.", "",
              *_table(["distance mm", "cards in view", "counted", "features", "extract ms", "match ms", "latency ms",
                       "recall", "precision", "t err mm"],

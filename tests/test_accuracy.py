@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bench.accuracy import HELD_OUT_FROM, is_held_out, run_world, targets
+from bench.accuracy import HELD_OUT_FROM, is_held_out, run, targets
 from bench.scenes import card_face
 from common.models.builders import scaled_views, tilted_views, view_features
 from common.detect.config import DetectorConfig, ExtractionConfig, MatchingConfig, RansacConfig, VerificationConfig
@@ -24,10 +24,12 @@ SOLIDS = "boxes and cans, within 1 cm and 3 deg"
 
 
 @pytest.fixture(scope="module")
-def held_out():
-    """The issue's targets on one held-out world of each suite (4 scenes each, as the benchmark runs them)."""
+def held_out(tmp_path_factory):
+    """The issue's targets on one held-out world of each suite (4 scenes each, as the benchmark runs them:
+    the two worlds side by side in two processes, ``moped bench accuracy --jobs 2``)."""
     assert is_held_out(HELD_OUT_SEED)
-    rows = targets(run_world("cards", HELD_OUT_SEED) + run_world("objects", HELD_OUT_SEED))
+    _, frames = run(["cards", "objects"], [HELD_OUT_SEED], tmp_path_factory.mktemp("accuracy"), jobs=2)
+    rows = targets(frames)
     for r in rows:
         print(f"{r['condition']}: recall {r['found']}/{r['instances']}, "
               f"precision {r['detections'] - r['false']}/{r['detections']}")

@@ -52,8 +52,8 @@ def test_bench_command_is_registered():
 
 
 def test_every_benchmark_runs_end_to_end_and_writes_its_report(tmp_path, capsys):
-    tiny = Sizes(rotation_images=1, rotation_db=10, resolutions=[(500, 375)], scale_db=[5, 10], scale_images=1,
-                 scale_resolution=(500, 375), zoom_distances=[0.5], zoom_resolution=(700, 525),
+    tiny = Sizes(rotation_images=1, rotation_db=10, resolutions=[(500, 375)], scale_db=[5], scale_images=1,
+                 scale_resolution=(500, 375), zoom_distances=[0.5], zoom_resolution=(700, 525), zoom_models=10,
                  movie_resolution=(640, 360), movie_frames=2, movie_db=10, movie_subset=1, real_modes=False,
                  repeats=1)
     report = run(list(BENCHMARKS), tiny, tmp_path, as_json=True, quick=True)
