@@ -20,7 +20,7 @@ from common.models.builders import build_planar_model
 from common.detect.camera import Camera
 from common.detect.geometry import matrix_to_rvec, rvec_to_matrix
 from common.models.database import Model, ModelDatabase
-from common.scenes.render import Box, Placement, render_box, render_cylinder
+from common.scenes.render import Placement, render_solid
 from common.scenes.synthetic import CardPlacement, background, card_homography
 
 TEXTURE_SIZE = (400, 300)
@@ -214,15 +214,15 @@ def backdrop(seed: int, size: tuple[int, int]) -> np.ndarray:
 
 @dataclass
 class Solid:
-    """One box or can (``common.scenes.render`` shapes) in a scene; ``model`` is None for a distractor."""
+    """One box, can or blob (``common.scenes.render`` shapes) in a scene; ``model`` is None for a distractor."""
     placement: Placement
     model: str | None
 
 
 def _draw_solid(img: np.ndarray, ids: np.ndarray, K: np.ndarray, solid: Solid, ident: int) -> float:
-    """Paint one box or can and its id; returns its projected area in the frame (px)."""
+    """Paint one box, can or blob and its id; returns its projected area in the frame (px)."""
     size = (ids.shape[1], ids.shape[0])
-    colour, alpha = (render_box if isinstance(solid.placement.shape, Box) else render_cylinder)(K, size, solid.placement)
+    colour, alpha = render_solid(K, size, solid.placement)
     img[:] = img * (1 - alpha[..., None]) + colour * alpha[..., None]
     ids[alpha > 0.5] = ident
     return float(np.count_nonzero(alpha > 0.5))

@@ -1,14 +1,16 @@
-"""Rendering of textured 3D objects (boxes, cylinders) into camera images with known poses.
+"""Rendering of textured 3D objects (boxes, cylinders, blobs) into camera images with known poses.
 
 Test inputs for the model builders and their documentation's walkthrough: a ``Box`` is drawn as one
 homography warp per visible face (back faces culled; a convex box's visible faces never overlap), a
-``Cylinder`` by inverse mapping, casting each pixel's ray onto the side and the caps. Objects are drawn far
-to near (painter's order) over a backdrop. Both use the builders' model frames (``common.models.builders``), so
-a model built from the same textures is in the frame the poses are given in.
+``Cylinder`` by inverse mapping, casting each pixel's ray onto the side and the caps, and a ``Blob`` (an
+irregular, non-convex lump) by inverse mapping too, each ray's first hit found by sampling and bisection.
+Objects are drawn far to near (painter's order) over a backdrop. Boxes and cylinders use the builders' model
+frames (``common.models.builders``), so a model built from the same textures is in the frame the poses are
+given in.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -33,9 +35,28 @@ class Cylinder:
 
 
 @dataclass
+class Blob:
+    """A star-shaped lump (a stone, a potato-shaped toy): its surface is r(u) u for unit directions u, where
+    r is the radius of the ellipsoid of semi-axes ``axes`` (along x, y, z) times 1 + sum_k a_k max(0, 1 -
+    (1 - u . c_k) / w_k)^3, ``bumps`` rows (c_k (3, unit), a_k, w_k): broad bumps (a_k > 0) and dents (a_k <
+    0), each reaching out to 1 - cos(angle) = w_k from c_k, large enough for concave parts that hide others.
+    ``texture`` wraps it by spherical coordinates (equirectangular): column = longitude, from -z like a
+    can's label (``common.models.builders.label_point``), row = angle from -y (the top). ``bound``: the
+    radius of a sphere about the origin that holds it."""
+    texture: np.ndarray
+    axes: tuple
+    bumps: np.ndarray
+    bound: float = field(init=False)
+
+    def __post_init__(self):
+        u = sphere_directions(4000)  # r is smooth: its maximum over these is within 1% of the true one
+        self.bound = float(1.02 * blob_radius(self, u).max())
+
+
+@dataclass
 class Placement:
     """One object in a scene and its pose (model frame to camera frame)."""
-    shape: Box | Cylinder
+    shape: Box | Cylinder | Blob
     rvec: np.ndarray
     tvec: np.ndarray
 
@@ -129,10 +150,16 @@ def render_cylinder(K: np.ndarray, size: tuple[int, int], placement: Placement) 
 
 
 def cylinder_window(K: np.ndarray, R: np.ndarray, t: np.ndarray, can: Cylinder, size: tuple[int, int]) -> tuple:
-    """The pixel rectangle (x0, y0, x1, y1) holding the can's image: its bounding box's projection,
-    or the whole image when part of that box is behind the camera."""
-    r, h = can.radius, can.height / 2
-    corners = np.array([[x, y, z] for x in (-r, r) for y in (-h, h) for z in (-r, r)]) @ R.T + t
+    """The pixel rectangle (x0, y0, x1, y1) holding the can's image (``box_window`` of its bounding box)."""
+    return box_window(K, R, t, (can.radius, can.height / 2, can.radius), size)
+
+
+def box_window(K: np.ndarray, R: np.ndarray, t: np.ndarray, half: tuple, size: tuple[int, int]) -> tuple:
+    """The pixel rectangle (x0, y0, x1, y1) holding the image of what lies inside the box of half sizes
+    ``half`` about the model origin: that box's projection, or the whole image when part of it is behind
+    the camera."""
+    hx, hy, hz = half
+    corners = np.array([[x, y, z] for x in (-hx, hx) for y in (-hy, hy) for z in (-hz, hz)]) @ R.T + t
     if np.any(corners[:, 2] <= 1e-6):
         return 0, 0, size[0], size[1]
     uv = corners[:, :2] / corners[:, 2:] * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]
@@ -141,18 +168,108 @@ def cylinder_window(K: np.ndarray, R: np.ndarray, t: np.ndarray, can: Cylinder, 
     return x0, y0, max(x0, x1), max(y0, y1)
 
 
+def blob_radius(blob: Blob, u: np.ndarray) -> np.ndarray:
+    """The blob's radius r(u) (N,) along unit directions ``u`` (N, 3)."""
+    ellipsoid = 1.0 / np.sqrt(((u / np.asarray(blob.axes, np.float64)) ** 2).sum(1))
+    c, a, w = blob.bumps[:, :3], blob.bumps[:, 3], blob.bumps[:, 4]
+    x = np.maximum(1.0 - (1.0 - u @ c.T) / w, 0.0)
+    return ellipsoid * (1.0 + (x * x * x) @ a)
+
+
+def blob_field(blob: Blob, p: np.ndarray) -> np.ndarray:
+    """f(p) = |p| - r(p / |p|) for points ``p`` (N, 3): negative inside the blob, zero on its surface."""
+    norm = np.maximum(np.sqrt(np.einsum("ij,ij->i", p, p)), 1e-12)
+    return norm - blob_radius(blob, p / norm[:, None])
+
+
+def sphere_directions(count: int) -> np.ndarray:
+    """``count`` unit vectors spread evenly over the sphere (a Fibonacci lattice; none along +-y)."""
+    y = 1.0 - (2 * np.arange(count) + 1.0) / count
+    a = np.pi * (3.0 - np.sqrt(5.0)) * np.arange(count)
+    r = np.sqrt(1.0 - y * y)
+    return np.column_stack([r * np.cos(a), y, r * np.sin(a)])
+
+
+def blob_surface(blob: Blob, count: int = 40000) -> np.ndarray:
+    """``count`` points (N, 3) spread over the blob's surface (by direction): its exact shape, densely."""
+    u = sphere_directions(count)
+    return u * blob_radius(blob, u)[:, None]
+
+
+def ray_blob(origin: np.ndarray, dirs: np.ndarray, blob: Blob, samples: int = 24, steps: int = 14,
+             chunk: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """First hit of rays (origin (3,), dirs (N, 3), model frame) on the blob: ``samples`` points along each
+    ray's chord through the bounding sphere, the first sign change of ``blob_field`` bisected ``steps``
+    times (a non-convex surface can be hit, left and hit again: the first hit is the one seen).
+
+    Returns the hit points (N, 3) and a hit mask (N,)."""
+    origin, dirs = np.asarray(origin, np.float64), np.asarray(dirs, np.float64)
+    bound = blob.bound
+    a, b = (dirs ** 2).sum(1), 2 * dirs @ origin
+    disc = b * b - 4 * a * (origin @ origin - bound * bound)
+    root = np.sqrt(np.maximum(disc, 0))
+    near, far = np.maximum((-b - root) / (2 * a), 0.0), (-b + root) / (2 * a)
+    points, hit = np.zeros((len(dirs), 3)), np.zeros(len(dirs), bool)
+    rows = np.nonzero((disc > 0) & (far > 0))[0]
+    frac = np.linspace(0.0, 1.0, samples)
+    for start in range(0, len(rows), chunk):
+        r = rows[start:start + chunk]
+        d, s0, s1 = dirs[r], near[r], far[r]
+        s = s0[:, None] + (s1 - s0)[:, None] * frac[None, :]
+        inside = blob_field(blob, (origin + s[..., None] * d[:, None, :]).reshape(-1, 3)).reshape(s.shape) <= 0
+        found = inside.any(1)
+        first = np.argmax(inside, axis=1)[found]
+        r, d, s = r[found], d[found], s[found]
+        lo, hi = s[np.arange(len(r)), np.maximum(first - 1, 0)], s[np.arange(len(r)), first]
+        for _ in range(steps):
+            mid = (lo + hi) / 2
+            out = blob_field(blob, origin + mid[:, None] * d) > 0
+            lo, hi = np.where(out, mid, lo), np.where(out, hi, mid)
+        points[r] = origin + ((lo + hi) / 2)[:, None] * d
+        hit[r] = True
+    return points, hit
+
+
+def render_blob(K: np.ndarray, size: tuple[int, int], placement: Placement) -> tuple[np.ndarray, np.ndarray]:
+    """The blob's colour layer and coverage in an image of ``size`` (width, height), one ray per pixel
+    within its bounding sphere's window."""
+    blob: Blob = placement.shape
+    R, t = rvec_to_matrix(placement.rvec), np.asarray(placement.tvec, np.float64)
+    x0, y0, x1, y1 = box_window(K, R, t, (blob.bound,) * 3, size)
+    colour = np.zeros((size[1], size[0], 3), np.float32)
+    alpha = np.zeros((size[1], size[0]), np.float32)
+    if x1 <= x0 or y1 <= y0:  # out of the frame
+        return colour, alpha
+    v, u = np.mgrid[y0:y1, x0:x1].astype(np.float64)
+    rays = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1], np.ones(u.size)], axis=1)
+    points, hit = ray_blob(-R.T @ t, rays @ R, blob)
+    hb, wb = blob.texture.shape[:2]
+    unit = points / np.maximum(np.linalg.norm(points, axis=1), 1e-12)[:, None]
+    map_u = ((np.arctan2(unit[:, 0], -unit[:, 2]) + np.pi) / (2 * np.pi) * wb - 0.5).reshape(u.shape)
+    map_v = np.clip(np.arccos(np.clip(-unit[:, 1], -1, 1)) / np.pi * hb - 0.5, 0, hb - 1).reshape(u.shape)
+    colour[y0:y1, x0:x1] = cv2.remap(blob.texture, map_u.astype(np.float32), map_v.astype(np.float32),
+                                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    alpha[y0:y1, x0:x1] = hit.reshape(u.shape)
+    return colour, alpha
+
+
+def render_solid(K: np.ndarray, size: tuple[int, int], placement: Placement) -> tuple[np.ndarray, np.ndarray]:
+    """The colour layer and coverage of one box, can or blob (``render_box``, ``render_cylinder``, ``render_blob``)."""
+    draw = {Box: render_box, Cylinder: render_cylinder, Blob: render_blob}[type(placement.shape)]
+    return draw(K, size, placement)
+
+
 def render_objects(K: np.ndarray, backdrop: np.ndarray, placements: list[Placement], seed: int = 0,
                    noise: float = 2.0) -> np.ndarray:
     """``backdrop`` (BGR) with the objects drawn far to near, plus Gaussian pixel noise."""
     size = (backdrop.shape[1], backdrop.shape[0])
     img = backdrop.astype(np.float32)
     for p in sorted(placements, key=lambda p: -float(np.linalg.norm(p.tvec))):
-        colour, alpha = (render_box if isinstance(p.shape, Box) else render_cylinder)(K, size, p)
+        colour, alpha = render_solid(K, size, p)
         img = img * (1 - alpha[..., None]) + colour * alpha[..., None]
     if noise > 0:
         img += np.random.default_rng(seed).normal(0, noise, img.shape)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
-
 
 
 def orbit_poses(count: int, distance: float, elevations_deg: tuple = (25.0, 45.0), target=(0.0, 0.0, 0.0),
