@@ -34,11 +34,13 @@ import numpy as np
 
 from common.detect.geometry import box_faces
 from common.models.builders import build_box_model, build_cylinder_model, build_planar_model
-from common.detect.config import DetectorConfig
+from common.detect.config import DetectorConfig, ExtractionConfig
+from common.detect.features import extract_features, to_gray
 from common.detect.geometry import matrix_to_rvec, rvec_to_matrix
 from common.models.database import Model, ModelDatabase
 from common.detect.pipeline import Detection, Detector
-from common.scenes.render import Box, Cylinder, Placement
+from common.scenes.render import (Blob, Box, Cylinder, Placement, blob_surface, look_at, ray_blob,
+                                 render_objects, sphere_directions)
 from common.scenes.synthetic import card_texture
 
 from .data import RESULTS, progress, pyplot
@@ -193,15 +195,64 @@ def random_can(rng, face_seed: int) -> Cylinder:
     return Cylinder(label, radius, height, tuple(int(v) for v in rng.integers(100, 230, 3)))
 
 
+def random_blob(rng, face_seed: int) -> Blob:
+    """An irregular lump 6-20 cm long, longer than wide (so its footprint has a heading): an ellipsoid with
+    5-8 broad bumps and dents of 10-25% (concave parts that hide others), printed all over with eight card
+    faces (equirectangular, as densely as a can's label)."""
+    a = float(rng.uniform(0.035, 0.08))
+    axes = (a, float(rng.uniform(0.03, 0.065)), max(0.03, a * float(rng.uniform(0.55, 0.8))))
+    k = int(rng.integers(5, 9))
+    directions = rng.normal(size=(k, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    amplitudes = rng.uniform(0.10, 0.25, k) * np.where(rng.random(k) < 0.4, -1.0, 1.0)
+    bumps = np.column_stack([directions, amplitudes, rng.uniform(0.25, 0.6, k)])
+    texture = np.vstack([np.hstack([card_face(face_seed + 4 * row + j, 300, 300) for j in range(4)]) for row in range(2)])
+    return Blob(texture, axes, bumps)
+
+
+def build_blob_model(blob: Blob, name: str, views: int = 36, px_per_m: float = 2000.0,
+                     config: ExtractionConfig = ExtractionConfig()) -> Model:
+    """The builder's model of a blob, in its true frame. There is no face image to build from, so SIFT (the
+    detector's own extraction) runs on renders of the blob alone, on a black background, from ``views``
+    directions all round, about ``px_per_m`` pixels per metre; each view keeps the features on the part of
+    the surface whose direction from the centre is nearer to its own than to any other view's (as a can's
+    views keep their sectors), so each spot gives one point, seen nearly head-on, at its exact 3D point
+    (``ray_blob``)."""
+    directions = sphere_directions(views)
+    bound = blob.bound
+    distance, f = 4.0 * bound, 4.0 * bound * px_per_m
+    side = int(2.4 * f * bound / np.sqrt(distance ** 2 - bound ** 2)) + 16
+    K = np.array([[f, 0, side / 2 - 0.5], [0, f, side / 2 - 0.5], [0, 0, 1.0]])
+    backdrop = np.zeros((side, side, 3), np.uint8)
+    points, descriptors = [], []
+    for k, d in enumerate(directions):
+        rvec, tvec = look_at(d * distance, np.zeros(3))
+        image = render_objects(K, backdrop, [Placement(blob, rvec, tvec)], noise=0.0)
+        features = extract_features(to_gray(image), config)
+        R, t = rvec_to_matrix(rvec), np.asarray(tvec)
+        rays = np.column_stack([(features.xy - K[[0, 1], [2, 2]]) / K[[0, 1], [0, 1]], np.ones(len(features))])
+        hits, hit = ray_blob(-R.T @ t, rays @ R, blob)
+        keep = hit & (np.argmax(hits @ directions.T, axis=1) == k)
+        points.append(hits[keep].astype(np.float32))
+        descriptors.append(features.descriptors[keep])
+    if sum(len(p) for p in points) < 10:
+        raise ValueError(f"blob model {name}: its renders have fewer than 10 SIFT features")
+    surface = blob_surface(blob)
+    return Model(name, np.concatenate(points), np.concatenate(descriptors), np.stack([surface.min(0), surface.max(0)]))
+
+
 def build_solid(shape, name: str) -> Model:
+    """The builder's model of a box, can or blob, in its true frame."""
     if isinstance(shape, Box):
         return build_box_model(shape.faces, shape.size, name)
+    if isinstance(shape, Blob):
+        return build_blob_model(shape, name)
     return build_cylinder_model(shape.label, shape.radius, shape.height, name)
 
 
 def solid_pose(rng, shape, camera, distance: float) -> tuple[np.ndarray, np.ndarray]:
-    """An object standing upright (or, for a box, lying on a side) with any heading, seen from 0-60 degrees
-    above, anywhere in the central part of the frame."""
+    """An object standing upright (or, for a box, lying on a side; a blob upright is on its lowest point)
+    with any heading, seen from 0-60 degrees above, anywhere in the central part of the frame."""
     heading = rvec_to_matrix(np.array([0.0, rng.uniform(0, 2 * np.pi), 0.0]))
     lying = np.eye(3)
     if isinstance(shape, Box) and rng.random() < 0.3:
@@ -261,10 +312,10 @@ SUITES = {"cards": card_world, "objects": object_world}
 
 def view_tilt_deg(kind: str, rvec: np.ndarray, tvec: np.ndarray) -> float:
     """How obliquely the object is seen: a card's normal against the line of sight; a box's most face-on
-    face; a can's side at its centre (the line of sight against the plane across its axis)."""
+    face; a can's side or a blob at its centre (the line of sight against the plane across its up axis)."""
     R = rvec_to_matrix(rvec)
     los = np.asarray(tvec, np.float64) / np.linalg.norm(tvec)
-    if kind == "can":
+    if kind in ("can", "blob"):
         return float(np.degrees(np.arcsin(min(1.0, abs(float(R[:, 1] @ los))))))
     normals = [R[:, 2]] if kind == "card" else [R[:, i] for i in range(3)]
     return float(np.degrees(np.arccos(min(1.0, max(abs(float(n @ los)) for n in normals)))))

@@ -1,7 +1,7 @@
 """Models built from photographs, on objects nobody tuned on: ``moped bench sfm``.
 
-Every *world* is generated from one seed: two boxes and two cans with random sizes and artwork (``bench.accuracy``'s generators). Each is
-photographed like a user would with a phone: 36 photos at 1280x720 around it at two heights, the object
+Every *world* is generated from one seed: two boxes, two cans and one blob (an irregular lump) with random sizes
+and artwork (``bench.accuracy``'s generators). Each is photographed like a user would with a phone: 36 photos at 1280x720 around it at two heights, the object
 100-300 px wide, standing on a floor in front of a wall. Per object, seeded: the photos carry the focal
 length in EXIF (JPEG, like a phone: FocalLength and the rounded FocalLengthIn35mmFilm) or nothing (PNG);
 the floor and wall are plain, or textured with other objects standing around (cluttered).
@@ -11,13 +11,13 @@ Each object is built with ``build_sfm_model`` (``--scale-length``: its true long
 - the *tie*: the similarity that puts the model's points on the true surface (robust least squares,
   ``fit_to_surface``), started from the one the object's own print gives (``texture_tie``: the model's
   descriptors matched to the builder's model of the same print, which is in the true frame); its scale
-  gives the scale error, its rotation and offset how far the model's frame is from the true object's
-  (axes and origin: 2 mm, 0.5 degrees), and it maps true poses to the poses the sfm model should be
+  gives the scale error, its rotation and offset how far the model's frame is from the frame the builder
+  should give the true object (``true_frame``; axes and origin: 2 mm, 0.5 degrees), and it maps true poses to the poses the sfm model should be
   found in. The spread of the per-photo rotations (built against true) is reported too: that is the
   photos' own pose noise;
 - detection: the accuracy suite's cluttered object scenes of these objects (``bench.accuracy.solid_frames``),
   detected with the sfm models and, on the same frames, with the box and cylinder builders' models of the
-  same objects; scored one to one at 1 cm and 3 degrees;
+  same objects (a blob's: ``bench.accuracy.build_blob_model``); scored one to one at 1 cm and 3 degrees;
 - build time.
 
 Seeds below 1000 are for tuning, the rest held out (``bench.accuracy.HELD_OUT_FROM``).
@@ -36,17 +36,17 @@ from common.detect.camera import Camera
 from common.detect.geometry import matrix_to_rvec, rotation_angle_deg, rvec_to_matrix
 from common.models.database import ModelDatabase
 from common.detect.pipeline import Detector
-from common.scenes.render import Box, Cylinder, Plane, orbit_poses, room_photo
+from common.scenes.render import Blob, Box, Cylinder, Plane, blob_field, blob_surface, orbit_poses, room_photo
 from common.scenes.synthetic import card_texture
 
-from .accuracy import (HELD_OUT_FROM, build_solid, is_held_out, parse_seeds, random_box,
+from .accuracy import (HELD_OUT_FROM, build_solid, is_held_out, parse_seeds, random_blob, random_box,
                        random_can, score_frame, solid_frames, tally, World)
 from .data import RESULTS, progress
 from .scenes import Instance
 
 PHOTOS = 36
 PHOTO_SIZE = (1280, 720)
-KINDS = ("box", "box", "can", "can")
+KINDS = ("box", "box", "can", "can")  # then one blob
 
 
 @dataclass
@@ -54,7 +54,7 @@ class PhotoSet:
     """One object's photos (``folder``) and their true poses (R, t: object frame to camera), by file name."""
     name: str
     kind: str
-    shape: Box | Cylinder
+    shape: Box | Cylinder | Blob
     folder: Path
     truth: dict
     camera: Camera
@@ -69,12 +69,34 @@ def plain_texture(rng, size: int = 64) -> np.ndarray:
     return np.clip(colour[None, None, :] * shade[..., None], 0, 255).astype(np.uint8)
 
 
+def true_frame(shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The frame ``build_sfm_model`` should give the object standing upright (README, "The model's frame"),
+    applied to its exact shape: the rows x, y, z of its axes and its origin in the object's true frame, and
+    its bounding box's size along them. For a box and a can that is their own frame; for a blob, y down, x
+    and z along the sides of the smallest rectangle around its footprint (``cv2.minAreaRect`` of dense
+    surface samples; one of its four headings), the origin at the centre of its bounding box in those axes."""
+    if isinstance(shape, Box):
+        return np.eye(3), np.zeros(3), np.asarray(shape.size, np.float64)
+    if isinstance(shape, Cylinder):
+        return np.eye(3), np.zeros(3), np.array([2 * shape.radius, shape.height, 2 * shape.radius])
+    p = blob_surface(shape)
+    a = np.radians(cv2.minAreaRect(p[:, [0, 2]].astype(np.float32))[2])
+    axes = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    c = p @ axes.T
+    lo, hi = c.min(0), c.max(0)
+    return axes, axes.T @ ((lo + hi) / 2), hi - lo
+
+
 def half_height(shape) -> float:
+    """How far the object's lowest point (y down) lies below its origin: it stands on the floor there."""
+    if isinstance(shape, Blob):
+        return float(blob_surface(shape)[:, 1].max())
     return shape.size[1] / 2 if isinstance(shape, Box) else shape.height / 2
 
 
 def longest_extent(shape) -> float:
-    return float(max(shape.size)) if isinstance(shape, Box) else float(max(2 * shape.radius, shape.height))
+    """The longest edge of the object's bounding box in ``true_frame`` (what ``--scale-length`` is given)."""
+    return float(max(true_frame(shape)[2]))
 
 
 def room(rng, floor_y: float, cluttered: bool, seed: int) -> list[Plane]:
@@ -137,14 +159,22 @@ def photo_set(shape, kind: str, name: str, folder: Path, seed: int, exif: bool, 
 
 
 def world_objects(seed: int) -> list[tuple[str, object]]:
+    """The world's boxes and cans (``KINDS``), then its blob, drawn from a stream of its own."""
     rng = np.random.default_rng([seed, 73])
     base = 40_000_000 + seed * 1000
-    return [(k, random_box(rng, base + 10 * i) if k == "box" else random_can(rng, base + 10 * i))
-            for i, k in enumerate(KINDS)]
+    # Face seeds 100 apart: a can's label takes face_seed + 0, 10, 20 and a box's faces face_seed + 0..5, so
+    # objects 10 apart shared artwork (the two cans two thirds of their labels: look-alikes, found in each
+    # other's place).
+    return [(k, random_box(rng, base + 100 * i) if k == "box" else random_can(rng, base + 100 * i))
+            for i, k in enumerate(KINDS)] + [("blob", random_blob(np.random.default_rng([seed, 74]), base + 500))]
 
 
 def surface_distance(shape, p: np.ndarray) -> np.ndarray:
     """Signed distance (m) of points (N, 3) in the object's true frame to its surface (negative inside)."""
+    if isinstance(shape, Blob):  # f / |grad f|: exact on the surface, first order near it
+        h = 1e-6
+        gradient = np.stack([blob_field(shape, p + h * e) - blob_field(shape, p - h * e) for e in np.eye(3)], 1) / (2 * h)
+        return blob_field(shape, p) / np.maximum(np.linalg.norm(gradient, axis=1), 1e-9)
     if isinstance(shape, Box):
         q = np.abs(p) - np.asarray(shape.size) / 2
     else:
@@ -198,12 +228,13 @@ def texture_tie(model, truth_model, seed: int, tolerance: float = 0.003) -> tupl
 
 
 def frame_error_deg(shape, A: np.ndarray) -> float:
-    """How far (degrees) the model's axes are from the true object's, given the rotation ``A`` from the
-    model frame to the true frame: both have y down along the floor's normal, so for a box the nearest of
-    its four headings about y counts, for a can (round about y) only the tilt of y."""
-    if isinstance(shape, Box):
-        return min(rotation_angle_deg(rvec_to_matrix(np.array([0.0, k * np.pi / 2, 0.0])), A) for k in range(4))
-    return float(np.degrees(np.arccos(min(1.0, abs(A[1, 1])))))
+    """How far (degrees) the model's axes are from ``true_frame``'s, given the rotation ``A`` from the
+    model frame to the true frame: both have y down along the floor's normal, so for a box or a blob the
+    nearest of its four headings about y counts, for a can (round about y) only the tilt of y."""
+    if isinstance(shape, Cylinder):
+        return float(np.degrees(np.arccos(min(1.0, abs(A[1, 1])))))
+    axes = true_frame(shape)[0]
+    return min(rotation_angle_deg(axes.T @ rvec_to_matrix(np.array([0.0, k * np.pi / 2, 0.0])), A) for k in range(4))
 
 
 def fit_to_surface(shape, points: np.ndarray, A: np.ndarray, b0: np.ndarray) -> dict:
@@ -229,7 +260,8 @@ def build_world(seed: int, root: Path) -> tuple[list[PhotoSet], list[dict], list
     sets, rows, models = [], [], []
     for i, (kind, shape) in enumerate(world_objects(seed)):
         name = f"sfm{seed:04d}_{i}_{kind}"
-        exif, cluttered = bool(rng.random() < 0.5), bool(rng.random() < 0.5)
+        choice = np.random.default_rng([seed, 76]) if kind == "blob" else rng  # the blob's own: the rest as before
+        exif, cluttered = bool(choice.random() < 0.5), bool(choice.random() < 0.5)
         ps = photo_set(shape, kind, name, root / name, seed * 10 + i, exif, cluttered)
         progress(f"sfm seed {seed}: {name} ({'EXIF' if exif else 'no EXIF'}, {'cluttered' if cluttered else 'plain'}) "
                  "photographed, building")
@@ -252,7 +284,7 @@ def build_world(seed: int, root: Path) -> tuple[list[PhotoSet], list[dict], list
                    spread_deg=spread_deg, surface_mm_median=fit["surface_mm_median"],
                    surface_mm_p90=fit["surface_mm_p90"], up_deg=float(np.degrees(np.arccos(min(1.0, abs(fit["A"][1, 1]))))),
                    frame_deg=frame_error_deg(shape, fit["A"]),
-                   origin_mm=float(np.linalg.norm(fit["b"]) * 1000),
+                   origin_mm=float(np.linalg.norm(fit["b"] - true_frame(shape)[1]) * 1000),
                    tie={"A": fit["A"].tolist(), "b": fit["b"].tolist()})
         progress(f"sfm seed {seed}: {name}: {row['build_s']:.0f} s, scale {row['scale_error']:+.2%}, "
                  f"surface {row['surface_mm_p90']:.1f} mm (90%), rotation spread {row['spread_deg']:.2f} deg, "
@@ -337,7 +369,7 @@ def report(results: dict, elapsed_s: float) -> str:
     for label, x in (("sfm", t), ("box / cylinder builders", b)):
         lines.append(f"| {label} | {x['found']}/{x['instances']} | {_fmt(x['recall'], '.2f')} | {x['false']}/{x['detections']} "
                      f"| {_fmt(x['precision'], '.3f')} | {_fmt(x['t_err_mm'], '.1f')} | {_fmt(x['r_err_deg'], '.1f')} |")
-    for kind, label in (("box", "boxes"), ("can", "cans")):
+    for kind, label in (("box", "boxes"), ("can", "cans"), ("blob", "blobs")):
         x = tally(frames["sfm"], lambda r, k=kind: r["kind"] == k)
         lines.append(f"| sfm, {label} only | {x['found']}/{x['instances']} | {_fmt(x['recall'], '.2f')} | "
                      f"{x['false']}/{x['detections']} | {_fmt(x['precision'], '.3f')} | {_fmt(x['t_err_mm'], '.1f')} | "

@@ -200,7 +200,9 @@ def ray_blob(origin: np.ndarray, dirs: np.ndarray, blob: Blob, samples: int = 24
              chunk: int = 20000) -> tuple[np.ndarray, np.ndarray]:
     """First hit of rays (origin (3,), dirs (N, 3), model frame) on the blob: ``samples`` points along each
     ray's chord through the bounding sphere, the first sign change of ``blob_field`` bisected ``steps``
-    times (a non-convex surface can be hit, left and hit again: the first hit is the one seen).
+    times (a non-convex surface can be hit, left and hit again: the first hit is the one seen). A part that
+    a ray crosses over less than one sample spacing (the chord / ``samples``, a few millimetres: a graze
+    a fraction of a millimetre deep, at an outline) can be missed.
 
     Returns the hit points (N, 3) and a hit mask (N,)."""
     origin, dirs = np.asarray(origin, np.float64), np.asarray(dirs, np.float64)
