@@ -1,23 +1,25 @@
 """Models built from photographs, on objects nobody tuned on: ``moped bench sfm``.
 
-Every *world* is generated from one seed: two boxes, two cans and one blob (an irregular lump) with random sizes
-and artwork (``bench.accuracy``'s generators). Each is photographed like a user would with a phone: 36 photos at 1280x720 around it at two heights, the object
-100-300 px wide, standing on a floor in front of a wall. Per object, seeded: the photos carry the focal
-length in EXIF (JPEG, like a phone: FocalLength and the rounded FocalLengthIn35mmFilm) or nothing (PNG);
-the floor and wall are plain, or textured with other objects standing around (cluttered).
+Every *world* is generated from one seed: two boxes, two cans and one blob (an irregular lump) with random
+sizes and artwork (``bench.accuracy``'s generators). Each is photographed like a user would with a phone: 36
+photos at 1280x720 around it at two heights, the object 150-260 px wide, standing on a floor in front of a
+wall. Per object, seeded: the photos carry the focal length in EXIF (JPEG, like a phone: FocalLength and the
+rounded FocalLengthIn35mmFilm) or nothing (PNG); the floor and wall are plain, or textured with other objects
+standing around (cluttered).
 
-Each object is built with ``build_sfm_model`` (``--scale-length``: its true longest extent) and measured:
+Each object is built with ``build_sfm_model`` (``--scale-length``: its true bounding box's longest edge,
+``longest_extent``) and measured:
 
 - the *tie*: the similarity that puts the model's points on the true surface (robust least squares,
   ``fit_to_surface``), started from the one the object's own print gives (``texture_tie``: the model's
   descriptors matched to the builder's model of the same print, which is in the true frame); its scale
-  gives the scale error, its rotation and offset how far the model's frame is from the frame the builder
-  should give the true object (``true_frame``; axes and origin: 2 mm, 0.5 degrees), and it maps true poses to the poses the sfm model should be
-  found in. The spread of the per-photo rotations (built against true) is reported too: that is the
-  photos' own pose noise;
+  gives the scale error, its rotation and offset how far the model's frame is from the one the sfm
+  builder should give the true object (``true_frame``; axes and origin: 2 mm, 0.5 degrees), and it maps
+  true poses to the poses the sfm model should be found in. The spread of the per-photo rotations (built
+  against true) is reported too: that is the photos' own pose noise;
 - detection: the accuracy suite's cluttered object scenes of these objects (``bench.accuracy.solid_frames``),
-  detected with the sfm models and, on the same frames, with the box and cylinder builders' models of the
-  same objects (a blob's: ``bench.accuracy.build_blob_model``); scored one to one at 1 cm and 3 degrees;
+  detected with the sfm models and, on the same frames, with the box, cylinder and blob builders' models of
+  the same objects (``bench.accuracy.build_solid``); scored one to one at 1 cm and 3 degrees;
 - build time.
 
 Seeds below 1000 are for tuning, the rest held out (``bench.accuracy.HELD_OUT_FROM``).
@@ -366,7 +368,7 @@ def report(results: dict, elapsed_s: float) -> str:
     lines += ["", "## Detection, sfm models against the builders' models of the same objects (same frames)", "",
               "| models | found / instances | recall | false / detections | precision | t err mm | r err deg |",
               "|---|---|---|---|---|---|---|"]
-    for label, x in (("sfm", t), ("box / cylinder builders", b)):
+    for label, x in (("sfm", t), ("builders (box, cylinder, blob)", b)):
         lines.append(f"| {label} | {x['found']}/{x['instances']} | {_fmt(x['recall'], '.2f')} | {x['false']}/{x['detections']} "
                      f"| {_fmt(x['precision'], '.3f')} | {_fmt(x['t_err_mm'], '.1f')} | {_fmt(x['r_err_deg'], '.1f')} |")
     for kind, label in (("box", "boxes"), ("can", "cans"), ("blob", "blobs")):
