@@ -48,6 +48,7 @@ from .scenes import Instance
 
 PHOTOS = 36
 PHOTO_SIZE = (1280, 720)
+PHOTO_ROLL_DEG = 2.0  # a phone held by hand is not level: each photo's roll, one standard deviation
 KINDS = ("box", "box", "can", "can")  # then one blob
 
 
@@ -150,7 +151,7 @@ def photo_set(shape, kind: str, name: str, folder: Path, seed: int, exif: bool, 
     folder.mkdir(parents=True, exist_ok=True)
     sensor_mm = 6.4  # a phone's sensor width: only EXIF's focal length in mm depends on it
     truth = {}
-    for i, (rvec, tvec) in enumerate(orbit_poses(count, distance, (20.0, 45.0), seed=seed)):
+    for i, (rvec, tvec) in enumerate(orbit_poses(count, distance, (20.0, 45.0), seed=seed, roll_deg=PHOTO_ROLL_DEG)):
         image = room_photo(camera.K, PHOTO_SIZE, rvec, tvec, planes, objects, seed=seed * 100 + i,
                            gain=float(rng.uniform(0.85, 1.15)))
         file = f"photo_{i:02d}.{'jpg' if exif else 'png'}"

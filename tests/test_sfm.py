@@ -21,7 +21,7 @@ from common.detect.pipeline import Detector
 from common.scenes.render import Box, Cylinder, Placement, orbit_poses, render_objects, table_texture, tabletop_photo
 from common.detect.features import Features
 from common.models.sfm import (SfmError, background_planes, build_sfm_model, exif_focal_px, image_gradient,
-                               masked, outline_height, parse_scale_points_spec, picked_distance)
+                               masked, outline_height, parse_scale_points_spec, photos_down, picked_distance)
 from common.scenes.synthetic import background, card_texture
 from launcher.cli import main
 from test_builders import pose_errors, scene_poses
@@ -126,6 +126,23 @@ def test_masks_keep_only_the_features_on_the_object():
     mask[30:60, 40:70] = 255
     kept = masked(features, mask)
     assert kept.xy.tolist() == [[50.0, 40.599998474121094]] and kept.descriptors[0, 0] == 128
+
+
+def test_down_from_level_photos_is_exact_where_their_mean_image_down_leans_and_rolls_average_out():
+    """Without a floor the model's y comes from the photos (``photos_down``): taken level, a third of an
+    orbit (mean image-down several degrees off) gives it exactly; a hand-held phone's 2-degree rolls over
+    36 photos all round leave it within 1.5 degrees (about 0.6 expected)."""
+    def from_down_deg(v):
+        return float(np.degrees(np.arccos(min(1.0, float(v @ [0.0, 1.0, 0.0]) / np.linalg.norm(v)))))
+
+    def named(poses):
+        return {f"p{i}": (rvec_to_matrix(r), t) for i, (r, t) in enumerate(poses)}
+
+    third = named(orbit_poses(36, 0.5, (20.0, 60.0), seed=4)[:12])
+    assert from_down_deg(np.mean([R[1] for R, _ in third.values()], axis=0)) > 3.0
+    assert from_down_deg(photos_down(third)) < 1e-6
+    rolled = named(orbit_poses(36, 0.5, (20.0, 45.0), seed=5, roll_deg=2.0))
+    assert from_down_deg(photos_down(rolled)) < 1.5
 
 
 def test_a_box_top_is_not_taken_for_the_floor_but_the_floor_is():

@@ -15,10 +15,11 @@ side), drops the background and puts the points in the object's frame, metric:
 - background: the floor and walls (``background_planes``: dominant planes with every camera and every
   other point on one side; a face of the object has the rest of the object behind it), then the connected
   group of points where the photos look (``object_mask``): other objects and stray points fall away.
-- y points down: along the floor's normal, away from the cameras (without a floor: the photos' mean
-  image-down direction); z and x lie along the sides of the smallest rectangle around the points'
-  footprint, z the side pointing most nearly away from the first photo's camera, x = y cross z. So the
-  identity rotation shows the object about as the first photo does, upright.
+- y points down: along the floor's normal, away from the cameras (without a floor: the direction most
+  nearly perpendicular to every photo's image-right axis, ``photos_down``); z and x lie along the sides of
+  the smallest rectangle around the points' footprint, z the side pointing most nearly away from the first
+  photo's camera, x = y cross z. So the identity rotation shows the object about as the first photo does,
+  upright.
 - origin at the centre of the object's bounding box in those axes: the points' box, its top (and, without
   a floor, its bottom) moved out to where the footprint's outline lies on an edge in the photos
   (``outline_height``: texture stops short of the rims, a plain top has no features), the bottom on the floor.
@@ -418,6 +419,23 @@ def floor_plane(xyz: np.ndarray, plane: tuple[np.ndarray, float], object_points:
     c = xyz[candidates[inliers]].mean(0)
     m = m if m @ n > 0 else -m
     return m, float(-m @ c)
+
+
+def photos_down(poses: dict) -> np.ndarray:
+    """The world's down direction (unit) that photos held upright give (poses {name: (R, t)}, world to
+    camera): each photo's image-right axis is then level whatever its elevation, so down is the direction
+    most nearly perpendicular to all of them (the least eigenvector of the sum of their outer products),
+    signed like the photos' mean image-down. The mean image-down itself leans toward the photos taken from
+    higher up or more often from one side (0.03-0.7 degrees on the benchmark's orbits of level photos). A
+    phone's roll tilts the image-right axis, and this estimate follows it a little more than the mean does
+    (by 2 cos^2 of the elevation: 2-degree rolls over 36 photos leave it about 0.6 degrees off). The mean is
+    kept when the photos' image-right axes span no plane (all taken facing one way)."""
+    rights = np.array([R[0] for R, _ in poses.values()])
+    mean_down = np.mean([R[1] for R, _ in poses.values()], axis=0)
+    w, v = np.linalg.eigh(rights.T @ rights)
+    if w[1] < 0.1 * w[2]:
+        return mean_down / np.linalg.norm(mean_down)
+    return v[:, 0] * np.sign(v[:, 0] @ mean_down)
 
 
 def viewed_centre(poses: dict) -> np.ndarray:
@@ -882,7 +900,7 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
     tolerance = options.plane_tolerance * distance
     planes = background_planes(xyz, centres, tolerance, options.seed)
     keep = object_mask(xyz, planes, looked_at, tolerance, options.object_gap * distance)
-    photo_down = np.mean([R[1] for R, _ in poses.values()], axis=0)
+    photo_down = photos_down(poses)
     plane = max(planes, key=lambda p: float(p[0] @ photo_down), default=None)  # the floor, not a wall
     if plane is not None and plane[0] @ photo_down < 0.5 * np.linalg.norm(photo_down):
         plane = None

@@ -275,10 +275,13 @@ def render_objects(K: np.ndarray, backdrop: np.ndarray, placements: list[Placeme
 
 
 def orbit_poses(count: int, distance: float, elevations_deg: tuple = (25.0, 45.0), target=(0.0, 0.0, 0.0),
-                seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+                seed: int = 0, roll_deg: float = 0.0) -> list[tuple[np.ndarray, np.ndarray]]:
     """``count`` camera poses around ``target`` (model frame, y down: cameras above have negative y),
-    spread over the given elevations and evenly in azimuth, with a little seeded jitter."""
+    spread over the given elevations and evenly in azimuth, with a little seeded jitter; each turned about
+    its optical axis by a normal draw of ``roll_deg`` degrees' deviation (a phone held by hand is not level;
+    drawn from a stream of its own, so the rest does not depend on it)."""
     rng = np.random.default_rng(seed)
+    rolls = np.radians(np.random.default_rng([seed, 1]).normal(0.0, roll_deg, count))
     poses = []
     for i in range(count):
         azimuth = 2 * np.pi * i / count + rng.uniform(-0.05, 0.05)
@@ -286,7 +289,9 @@ def orbit_poses(count: int, distance: float, elevations_deg: tuple = (25.0, 45.0
         d = distance * rng.uniform(0.9, 1.1)
         eye = np.asarray(target) + d * np.array([np.sin(azimuth) * np.cos(elevation), -np.sin(elevation),
                                                  -np.cos(azimuth) * np.cos(elevation)])
-        poses.append(look_at(eye, np.asarray(target, np.float64)))
+        rvec, tvec = look_at(eye, np.asarray(target, np.float64))
+        roll = rvec_to_matrix(np.array([0.0, 0.0, rolls[i]]))
+        poses.append((cv2.Rodrigues(roll @ rvec_to_matrix(rvec))[0].reshape(3), roll @ tvec))
     return poses
 
 
