@@ -7,8 +7,10 @@ wall. Per object, seeded: the photos carry the focal length in EXIF (JPEG, like 
 rounded FocalLengthIn35mmFilm) or nothing (PNG); the floor and wall are plain, or textured with other objects
 standing around (cluttered).
 
-Each object is built with ``build_sfm_model`` (``--scale-length``: its true bounding box's longest edge,
-``longest_extent``) and measured:
+Each box and can is built with ``build_sfm_model`` (``--scale-length``: its true bounding box's longest
+edge, ``longest_extent``), each blob with ``--scale-points`` (``scale_pick``: two marks on it in a photo and
+their true distance; its photos, taken from above, do not show its bottom, so its points' box is short) and
+measured:
 
 - the *tie*: the similarity that puts the model's points on the true surface (robust least squares,
   ``fit_to_surface``), started from the one the object's own print gives (``texture_tie``: the model's
@@ -38,13 +40,14 @@ from common.detect.camera import Camera
 from common.detect.geometry import matrix_to_rvec, rotation_angle_deg, rvec_to_matrix
 from common.models.database import ModelDatabase
 from common.detect.pipeline import Detector
-from common.scenes.render import Blob, Box, Cylinder, Plane, blob_field, blob_surface, orbit_poses, room_photo
+from common.scenes.render import (Blob, Box, Cylinder, Plane, blob_field, blob_surface, box_window, orbit_poses,
+                                  ray_blob, room_photo)
 from common.scenes.synthetic import card_texture
 
 from .accuracy import (HELD_OUT_FROM, build_solid, is_held_out, parse_seeds, random_blob, random_box,
                        random_can, score_frame, solid_frames, tally, World)
 from .data import RESULTS, progress
-from .scenes import Instance
+from .scenes import Instance, card_face
 
 PHOTOS = 36
 PHOTO_SIZE = (1280, 720)
@@ -63,6 +66,7 @@ class PhotoSet:
     camera: Camera
     exif: bool
     cluttered: bool
+    objects: list  # (shape, rvec, position) in the scene: the object first, then what stands around it
 
 
 def plain_texture(rng, size: int = 64) -> np.ndarray:
@@ -103,12 +107,15 @@ def longest_extent(shape) -> float:
 
 
 def room(rng, floor_y: float, cluttered: bool, seed: int) -> list[Plane]:
-    """A 6 m floor at y = ``floor_y`` and a 6 m wide wall 1.5-2.5 m behind the object (+z), plain or textured."""
+    """A 6 m floor at y = ``floor_y`` and a 6 m wide wall 1.5-2.5 m behind the object (+z), plain or textured;
+    a textured room also has a 1.2 m rug under the object, densely printed at 1 mm a pixel (``card_face``:
+    the floor's large flat shapes, at 3.75 mm a pixel, gave too few points for its plane to be found)."""
     wall_z, height = float(rng.uniform(1.5, 2.5)), 3.0
     floor_tex = card_texture(seed, 1600, 1600) if cluttered else plain_texture(rng)
     wall_tex = card_texture(seed + 1, 1600, 800) if cluttered else plain_texture(rng)
-    return [Plane(floor_tex, (0.0, floor_y, 0.0), (1.0, 0, 0), (0, 0, -1.0), (6.0, 6.0)),
-            Plane(wall_tex, (0.0, floor_y - height / 2, wall_z), (1.0, 0, 0), (0, 1.0, 0), (6.0, height))]
+    rug = [Plane(card_face(60_000_000 + seed, 1200, 1200), (0.0, floor_y, 0.0), (1.0, 0, 0), (0, 0, -1.0), (1.2, 1.2))]
+    return ([Plane(floor_tex, (0.0, floor_y, 0.0), (1.0, 0, 0), (0, 0, -1.0), (6.0, 6.0))] + (rug if cluttered else [])
+            + [Plane(wall_tex, (0.0, floor_y - height / 2, wall_z), (1.0, 0, 0), (0, 1.0, 0), (6.0, height))])
 
 
 def neighbours(rng, floor_y: float, seed: int) -> list[tuple]:
@@ -158,7 +165,36 @@ def photo_set(shape, kind: str, name: str, folder: Path, seed: int, exif: bool, 
         write_photo(folder / file, image, f * sensor_mm / w if exif else None,
                     int(round(f * 43.27 / np.hypot(w, h))) if exif else None)
         truth[file] = (rvec_to_matrix(rvec), np.asarray(tvec, np.float64))
-    return PhotoSet(name, kind, shape, folder, truth, camera, exif, cluttered)
+    return PhotoSet(name, kind, shape, folder, truth, camera, exif, cluttered, objects)
+
+
+def scale_pick(ps: PhotoSet, margin_px: int = 20) -> str:
+    """What a user gives as ``--scale-points`` for an object without edges or corners (a blob): in the first
+    photo where nothing stands in front of them, the two pixels on the object farthest apart along the row
+    through its middle, ``margin_px`` inside its outline (the depth search compares 15 x 15 patches), and
+    the true distance between the surface points they show (a tape measure between two marks on it)."""
+    K, size = ps.camera.K, (ps.camera.width, ps.camera.height)
+    for photo in sorted(ps.truth):
+        R, t = ps.truth[photo]
+        x0, y0, x1, y1 = box_window(K, R, t, (ps.shape.bound,) * 3, size)
+        v, u = np.mgrid[y0:y1, x0:x1].astype(np.float64)
+        rays = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1], np.ones(u.size)], 1)
+        points, hit = ray_blob(-R.T @ t, rays @ R, ps.shape)
+        inner = cv2.erode(hit.reshape(u.shape).astype(np.uint8), np.ones((2 * margin_px + 1,) * 2, np.uint8)) > 0
+        rows = np.nonzero(inner.any(1))[0]
+        if len(rows) == 0:
+            continue
+        row = rows[len(rows) // 2]
+        cols = np.nonzero(inner[row])[0]
+        picks = [(int(x0 + c), int(y0 + row)) for c in (cols[0], cols[-1])]
+        rvec = matrix_to_rvec(R)
+        alone = room_photo(K, size, rvec, t, [], ps.objects[:1], noise=0.0)
+        seen = room_photo(K, size, rvec, t, [], ps.objects, noise=0.0)
+        if any(np.any(alone[y - 8:y + 9, x - 8:x + 9] != seen[y - 8:y + 9, x - 8:x + 9]) for x, y in picks):
+            continue  # another object hides one of them here
+        metres = float(np.linalg.norm(points.reshape(*u.shape, 3)[row, cols[0]] - points.reshape(*u.shape, 3)[row, cols[-1]]))
+        return f"{photo}:{picks[0][0]},{picks[0][1]}:{picks[1][0]},{picks[1][1]}:{metres:.6f}"
+    raise ValueError(f"{ps.name}: no photo shows two points on it to pick")
 
 
 def world_objects(seed: int) -> list[tuple[str, object]]:
@@ -272,7 +308,12 @@ def build_world(seed: int, root: Path) -> tuple[list[PhotoSet], list[dict], list
         row = {"seed": seed, "name": name, "kind": kind, "exif": exif, "cluttered": cluttered,
                "true_extent_m": longest_extent(shape)}
         try:
-            result = build_sfm_model(ps.folder, name, scale_length=longest_extent(shape), progress=lambda m: None)
+            if kind == "blob":  # no box to measure: a known distance between two marks, as a user would
+                row["scale_from"] = scale_pick(ps)
+                result = build_sfm_model(ps.folder, name, scale_points=row["scale_from"], progress=lambda m: None)
+            else:
+                row["scale_from"] = f"--scale-length {longest_extent(shape):.4f}"
+                result = build_sfm_model(ps.folder, name, scale_length=longest_extent(shape), progress=lambda m: None)
         except SfmError as exc:
             row.update(error=str(exc), build_s=time.perf_counter() - t0)
             rows.append(row)
@@ -378,15 +419,17 @@ def report(results: dict, elapsed_s: float) -> str:
                      f"{x['false']}/{x['detections']} | {_fmt(x['precision'], '.3f')} | {_fmt(x['t_err_mm'], '.1f')} | "
                      f"{_fmt(x['r_err_deg'], '.1f')} |")
     lines += ["", "## Every object", "",
-              "| object | EXIF | background | photos | points | scale error | focal error | surface mm (90%) | origin mm "
-              "| axes deg | up deg | photo rotation spread deg | build s |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| object | EXIF | background | scale from | photos | points | scale error | focal error | surface mm (90%) "
+              "| origin mm | axes deg | up deg | photo rotation spread deg | build s |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in builds:
+        scale_from = "--scale-points" if r.get("scale_from", "").count(":") == 3 else "--scale-length"
         if "error" in r:
             lines.append(f"| {r['name']} | {'yes' if r['exif'] else 'no'} | {'cluttered' if r['cluttered'] else 'plain'} "
-                         f"| failed: {r['error']} | | | | | | | | | {r['build_s']:.0f} |")
+                         f"| {scale_from} | failed: {r['error']} | | | | | | | | | {r['build_s']:.0f} |")
             continue
         lines.append(f"| {r['name']} | {'yes' if r['exif'] else 'no'} | {'cluttered' if r['cluttered'] else 'plain'} | "
-                     f"{r['photos']} | {r['points']} | {r['scale_error']:+.2%} | {r['focal_error']:+.2%} | "
+                     f"{scale_from} | {r['photos']} | {r['points']} | {r['scale_error']:+.2%} | {r['focal_error']:+.2%} | "
                      f"{r['surface_mm_p90']:.1f} | {r['origin_mm']:.1f} | {r['frame_deg']:.2f} | {r['up_deg']:.2f} | {r['spread_deg']:.2f} | "
                      f"{r['build_s']:.0f} |")
     return "\n".join(lines) + "\n"
