@@ -13,8 +13,9 @@ their true distance; its photos, taken from above, do not show its bottom, so it
 measured:
 
 - the *tie*: the similarity that puts the model's points on the true surface (robust least squares,
-  ``fit_to_surface``), started from the one the object's own print gives (``texture_tie``: the model's
-  descriptors matched to the builder's model of the same print, which is in the true frame); its scale
+  ``fit_to_surface``, with the print's matched points on theirs), started from the one the object's own
+  print gives (``texture_tie``: the model's descriptors matched to the builder's model of the same print,
+  which is in the true frame); its scale
   gives the scale error, its rotation and offset how far the model's frame is from the one the sfm
   builder should give the true object (``true_frame``; axes and origin: 2 mm, 0.5 degrees), and it maps
   true poses to the poses the sfm model should be found in. The spread of the per-photo rotations (built
@@ -168,11 +169,13 @@ def photo_set(shape, kind: str, name: str, folder: Path, seed: int, exif: bool, 
     return PhotoSet(name, kind, shape, folder, truth, camera, exif, cluttered, objects)
 
 
-def scale_pick(ps: PhotoSet, margin_px: int = 20) -> str:
+def scale_pick(ps: PhotoSet, margin_px: int = 20, band_px: int = 30) -> str:
     """What a user gives as ``--scale-points`` for an object without edges or corners (a blob): in the first
-    photo where nothing stands in front of them, the two pixels on the object farthest apart along the row
-    through its middle, ``margin_px`` inside its outline (the depth search compares 15 x 15 patches), and
-    the true distance between the surface points they show (a tape measure between two marks on it)."""
+    photo where nothing stands in front of them, two well-textured spots on the object far apart (as the
+    build's error message asks), ``margin_px`` inside its outline (the depth search compares 15 x 15
+    patches), and the true distance between the surface points they show (a tape measure between two marks
+    on it). The spots: within ``band_px`` rows of the object's middle row, in the left and the right third
+    of its width, the pixel of most texture both ways (``cv2.cornerMinEigenVal`` over 15 x 15)."""
     K, size = ps.camera.K, (ps.camera.width, ps.camera.height)
     for photo in sorted(ps.truth):
         R, t = ps.truth[photo]
@@ -180,20 +183,31 @@ def scale_pick(ps: PhotoSet, margin_px: int = 20) -> str:
         v, u = np.mgrid[y0:y1, x0:x1].astype(np.float64)
         rays = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1], np.ones(u.size)], 1)
         points, hit = ray_blob(-R.T @ t, rays @ R, ps.shape)
+        points = points.reshape(*u.shape, 3)
         inner = cv2.erode(hit.reshape(u.shape).astype(np.uint8), np.ones((2 * margin_px + 1,) * 2, np.uint8)) > 0
         rows = np.nonzero(inner.any(1))[0]
         if len(rows) == 0:
             continue
-        row = rows[len(rows) // 2]
-        cols = np.nonzero(inner[row])[0]
-        picks = [(int(x0 + c), int(y0 + row)) for c in (cols[0], cols[-1])]
+        middle = rows[len(rows) // 2]
+        cols = np.nonzero(inner[middle])[0]
+        gray = cv2.cvtColor(cv2.imread(str(ps.folder / photo)), cv2.COLOR_BGR2GRAY)
+        texture = cv2.cornerMinEigenVal(gray, 15)[y0:y1, x0:x1]
+        near = np.zeros_like(inner)
+        near[max(middle - band_px, 0):middle + band_px + 1] = True
+        third = (cols[-1] - cols[0]) / 3
+        picks = []
+        for lo, hi in ((cols[0], cols[0] + third), (cols[-1] - third, cols[-1])):
+            where = inner & near & (np.arange(u.shape[1]) >= lo)[None] & (np.arange(u.shape[1]) <= hi)[None]
+            r, c = np.unravel_index(int(np.argmax(np.where(where, texture, -1.0))), where.shape)
+            picks.append((int(r), int(c)))
         rvec = matrix_to_rvec(R)
         alone = room_photo(K, size, rvec, t, [], ps.objects[:1], noise=0.0)
         seen = room_photo(K, size, rvec, t, [], ps.objects, noise=0.0)
-        if any(np.any(alone[y - 8:y + 9, x - 8:x + 9] != seen[y - 8:y + 9, x - 8:x + 9]) for x, y in picks):
+        pixels = [(x0 + c, y0 + r) for r, c in picks]
+        if any(np.any(alone[y - 8:y + 9, x - 8:x + 9] != seen[y - 8:y + 9, x - 8:x + 9]) for x, y in pixels):
             continue  # another object hides one of them here
-        metres = float(np.linalg.norm(points.reshape(*u.shape, 3)[row, cols[0]] - points.reshape(*u.shape, 3)[row, cols[-1]]))
-        return f"{photo}:{picks[0][0]},{picks[0][1]}:{picks[1][0]},{picks[1][1]}:{metres:.6f}"
+        metres = float(np.linalg.norm(points[picks[0]] - points[picks[1]]))
+        return f"{photo}:{pixels[0][0]},{pixels[0][1]}:{pixels[1][0]},{pixels[1][1]}:{metres:.6f}"
     raise ValueError(f"{ps.name}: no photo shows two points on it to pick")
 
 
@@ -241,11 +255,12 @@ def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.
     return s, R, md - s * R @ ms
 
 
-def texture_tie(model, truth_model, seed: int, tolerance: float = 0.003) -> tuple[np.ndarray, np.ndarray]:
+def texture_tie(model, truth_model, seed: int, tolerance: float = 0.003) -> tuple[np.ndarray, np.ndarray, tuple]:
     """The rotation and offset (A, b), x_true ~ A (s x) + b, that the object's own print gives: each sfm
     point's descriptors matched to the true model's (built from the same print in the true frame; ratio
-    test), then a RANSAC similarity over the 3D pairs (inliers within ``tolerance`` m). Unlike the photos'
-    poses it fixes a can's turn about its axis as well as the rest."""
+    test), then a RANSAC similarity over the 3D pairs (inliers within ``tolerance`` m); and the pairs that
+    agree (model points, true points). Unlike the photos' poses it fixes a can's turn about its axis as
+    well as the rest."""
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(model.descriptors.astype(np.float32),
                                                truth_model.descriptors.astype(np.float32), k=2)
     good = [(m.queryIdx, m.trainIdx) for m, n in (p for p in pairs if len(p) == 2) if m.distance < 0.8 * n.distance]
@@ -263,7 +278,7 @@ def texture_tie(model, truth_model, seed: int, tolerance: float = 0.003) -> tupl
     if best.sum() < 6:
         raise ValueError(f"{model.name}: its print does not match the true model's ({best.sum()} pairs agree)")
     s, R, b = similarity(src[best], dst[best])
-    return R, b
+    return R, b, (src[best], dst[best])
 
 
 def frame_error_deg(shape, A: np.ndarray) -> float:
@@ -276,18 +291,22 @@ def frame_error_deg(shape, A: np.ndarray) -> float:
     return min(rotation_angle_deg(axes.T @ rvec_to_matrix(np.array([0.0, k * np.pi / 2, 0.0])), A) for k in range(4))
 
 
-def fit_to_surface(shape, points: np.ndarray, A: np.ndarray, b0: np.ndarray) -> dict:
-    """The similarity x_true = A' (s x) + b that best puts the model's points on the true surface (robust
-    least squares, from the rotation ``A`` and offset ``b0``): its scale, rotation, offset and the points'
-    distances to the surface after it."""
+def fit_to_surface(shape, points: np.ndarray, A: np.ndarray, b0: np.ndarray, pairs: tuple) -> dict:
+    """The similarity x_true = A' (s x) + b that best puts the model's points on the true surface and the
+    print's matched points (``pairs``: model points, true points) on theirs (robust least squares, from the
+    rotation ``A`` and offset ``b0``): its scale, rotation, offset and the points' distances to the surface
+    after it. The surface alone leaves a can's turn about its axis free (seen: 3 degrees apart for two
+    scales of one model); the pairs fix it."""
     from scipy.optimize import least_squares
+    src, dst = pairs
 
-    def transform(v):
-        return (points * np.exp(v[6])) @ (rvec_to_matrix(v[:3]) @ A).T + v[3:6]
+    def transform(v, x):
+        return (x * np.exp(v[6])) @ (rvec_to_matrix(v[:3]) @ A).T + v[3:6]
 
-    fit = least_squares(lambda v: surface_distance(shape, transform(v)), np.r_[np.zeros(3), b0, 0.0],
-                        loss="soft_l1", f_scale=0.001)
-    d = np.abs(surface_distance(shape, transform(fit.x)))
+    fit = least_squares(lambda v: np.concatenate([surface_distance(shape, transform(v, points)),
+                                                  (transform(v, src) - dst).ravel()]),
+                        np.r_[np.zeros(3), b0, 0.0], loss="soft_l1", f_scale=0.001)
+    d = np.abs(surface_distance(shape, transform(fit.x, points)))
     return {"scale": float(np.exp(fit.x[6])), "A": rvec_to_matrix(fit.x[:3]) @ A, "b": fit.x[3:6],
             "surface_mm_median": float(np.median(d) * 1000), "surface_mm_p90": float(np.percentile(d, 90) * 1000)}
 
@@ -395,10 +414,11 @@ def report(results: dict, elapsed_s: float) -> str:
     build_s = max((r["build_s"] for r in builds), default=None)
     t = tally(frames["sfm"])
     rows = [("scale error (worst object)", "<= 1%", _fmt(scale, ".2%"), scale is not None and scale <= 0.01),
-            ("frame: the model's frame on the true object's (worst origin, worst axes; 90% of points within, "
-             "after one similarity)", "2 mm, 0.5 deg",
-             f"{_fmt(origin_mm, '.1f')} mm, {_fmt(frame_deg, '.2f')} deg; {_fmt(surface_mm, '.1f')} mm",
-             origin_mm is not None and origin_mm <= 2 and frame_deg <= 0.5 and surface_mm <= 2),
+            ("frame consistent: one similarity puts the model's points on the true surface (worst object, 90% "
+             "of its points within)", "2 mm", f"{_fmt(surface_mm, '.1f')} mm", surface_mm is not None and surface_mm <= 2),
+            ("frame as specified: the model's origin and axes against the ones `true_frame` gives the true object "
+             "(worst origin, worst axes)", "2 mm, 0.5 deg", f"{_fmt(origin_mm, '.1f')} mm, {_fmt(frame_deg, '.2f')} deg",
+             origin_mm is not None and origin_mm <= 2 and frame_deg <= 0.5),
             ("detection recall at 1 cm / 3 deg", ">= 0.9", f"{_fmt(t['recall'], '.2f')} ({t['found']}/{t['instances']})",
              t["recall"] is not None and t["recall"] >= 0.9),
             ("detection precision", ">= 0.97", f"{_fmt(t['precision'], '.3f')} ({t['detections'] - t['false']}/{t['detections']})",

@@ -238,27 +238,57 @@ def test_cli_build_records_its_scale_and_draws_a_preview(built, tmp_path, capsys
     assert "from --scale-length 0.16 m, the box's longest edge" in line and "30 of 30 photos" in line
 
 
-def test_a_cans_top_is_found_from_its_outline_where_its_points_stop_short():
-    """Points on the label only up to 8 mm below the rim (as SIFT's keypoints stop short of it): the outline
-    of the footprint, lifted to the right height, lies on the rim in every photo, so the top comes out at
-    the rim, not at the highest points, within a millimetre; and the bottom likewise."""
-    can = Cylinder(card_texture(6, 480, 270), RADIUS, HEIGHT)
-    rng = np.random.default_rng(0)
-    angle, y = rng.uniform(0, 2 * np.pi, 400), rng.uniform(-HEIGHT / 2 + 0.008, HEIGHT / 2 - 0.008, 400)
-    xyz = np.column_stack([RADIUS * np.cos(angle), y, RADIUS * np.sin(angle)])
+def can_views(photo, elevation_deg=(25.0, 45.0)) -> list:
+    """Twelve photos of a can 0.4 m away (``photo(rvec, tvec, i)`` renders one), as ``outline_height`` takes them."""
     views = []
-    for i, (rvec, tvec) in enumerate(orbit_poses(12, 0.4, seed=2)):
-        image = render_objects(CAMERA.K, background(80 + i, 640, 480), [Placement(can, rvec, tvec)], seed=i)
+    for i, (rvec, tvec) in enumerate(orbit_poses(12, 0.4, elevation_deg, seed=2)):
+        image = photo(rvec, tvec, i)
         R, t = rvec_to_matrix(rvec), np.asarray(tvec, np.float64)
 
         def project(points, R=R, t=t):
             cam = points @ R.T + t
             return cam[:, :2] / cam[:, 2:] * [CAMERA.fx, CAMERA.fy] + [CAMERA.cx, CAMERA.cy]
         views.append((image_gradient(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)), project))
+    return views
+
+
+def label_points(noise_m: float) -> np.ndarray:
+    """400 points on a can's label up to 8 mm from its rims (as SIFT's keypoints stop short of them), their
+    distance from the axis off by ``noise_m`` (one standard deviation)."""
+    rng = np.random.default_rng(0)
+    angle, y = rng.uniform(0, 2 * np.pi, 400), rng.uniform(-HEIGHT / 2 + 0.008, HEIGHT / 2 - 0.008, 400)
+    r = RADIUS + rng.normal(0.0, noise_m, 400)
+    return np.column_stack([r * np.cos(angle), y, r * np.sin(angle)])
+
+
+def test_a_cans_top_is_found_from_its_outline_where_its_points_stop_short():
+    """The outline of the footprint, lifted to the right height, lies on the rim in every photo, so the top
+    comes out at the rim, not at the highest points, within a millimetre; and the bottom likewise."""
+    can = Cylinder(card_texture(6, 480, 270), RADIUS, HEIGHT)
+    views = can_views(lambda rvec, tvec, i: render_objects(CAMERA.K, background(80 + i, 640, 480),
+                                                           [Placement(can, rvec, tvec)], seed=i))
+    xyz = label_points(0.0)
+    y = xyz[:, 1]
     top, voted = outline_height(views, xyz, np.eye(3), np.linspace(y.min(), y.min() - 0.03, 121))
     bottom, _ = outline_height(views, xyz, np.eye(3), np.linspace(y.max(), y.max() + 0.03, 121))
     assert voted == 12
     assert abs(top + HEIGHT / 2) < 0.001 and abs(bottom - HEIGHT / 2) < 0.001, (top, bottom, y.min(), y.max())
+
+
+def test_a_cans_bottom_on_a_plain_floor_is_found_at_its_rim_where_its_points_are_noisy():
+    """Points 1 mm noisy about the axis: their outline lies outside the can's, and the bottom rim, which
+    photos from above see only at its front against a plain floor, then matches more than a millimetre too
+    high (1.3 mm). With the outline also tried moved in and out (``offsets``, as ``build_sfm_model`` tries
+    them 0.4 m away), the best pair finds the bottom rim within 0.7 mm (steps of 0.25 mm)."""
+    can = Cylinder(card_texture(6, 480, 270), RADIUS, HEIGHT)
+    floor = np.full((64, 64, 3), 150, np.uint8)
+    views = can_views(lambda rvec, tvec, i: tabletop_photo(CAMERA.K, (640, 480), Placement(can, rvec, tvec), floor,
+                                                           1.0, HEIGHT / 2, seed=i), (20.0, 45.0))
+    xyz = label_points(0.001)
+    bottoms = np.linspace(xyz[:, 1].max(), xyz[:, 1].max() + 0.03, 121)
+    assert outline_height(views, xyz, np.eye(3), bottoms)[0] - HEIGHT / 2 < -0.0012
+    bottom, _ = outline_height(views, xyz, np.eye(3), bottoms, 0.004 * 0.4 * np.linspace(-1.0, 0.5, 7))
+    assert abs(bottom - HEIGHT / 2) < 0.0007, bottom
 
 
 # the box's longest edge (0.16 m, along x): its top front one, from the top front left to the top front right corner

@@ -294,6 +294,7 @@ def self_calibrate(rec, progress: Callable[[str], None], start: tuple[float, flo
         trial.cameras[camera_id] = camera
         ba = pycolmap.BundleAdjustmentOptions()
         ba.refine_focal_length = True
+        ba.print_summary = False  # COLMAP's report goes to stderr whatever its log level
         pycolmap.bundle_adjustment(trial, ba)
         tries.append((trial.compute_mean_reprojection_error(), trial.cameras[camera_id].mean_focal_length(), trial))
     focals = [f for _, f, _ in tries]
@@ -567,23 +568,40 @@ def outline_edge_profile(gradient: tuple[np.ndarray, np.ndarray], project: Calla
     return np.where(inside.all(1), profile, np.nan)
 
 
+def offset_outline(outline: np.ndarray, distance: float) -> np.ndarray:
+    """A closed convex outline (N, 2), counter- or clockwise, moved ``distance`` outward along its normals."""
+    tangent = np.roll(outline, -1, axis=0) - np.roll(outline, 1, axis=0)
+    normal = np.stack([tangent[:, 1], -tangent[:, 0]], 1) / np.maximum(np.linalg.norm(tangent, axis=1), 1e-12)[:, None]
+    normal *= np.sign(((outline - outline.mean(0)) * normal).sum(1))[:, None]
+    return outline + distance * normal
+
+
 def outline_height(views: list[tuple[tuple, Callable]], xyz: np.ndarray, axes: np.ndarray,
-                   heights: np.ndarray) -> tuple[float, int]:
+                   heights: np.ndarray, offsets: np.ndarray = np.zeros(1)) -> tuple[float, int]:
     """Of candidate ``heights`` (along the object's y axis), the one where the object's top or bottom face
     is, from its outline in the photos: texture rarely reaches an object's rims, and a plain top has no
-    features at all, so the points stop short of them. In each photo the footprint's outline lifted to the
-    right height lies on an edge (the face against the sides, the background or the floor); each photo's
-    profile, divided by its median, is summed and the best candidate wins. Returns it and how many photos
-    voted (none: the first candidate)."""
-    outline = footprint_outline(xyz, axes)
-    total, used = np.zeros(len(heights)), 0
-    for gradient, project in views:
-        profile = outline_edge_profile(gradient, project, outline, axes, heights)
-        if not np.all(np.isfinite(profile)) or np.median(profile) <= 0:
-            continue
-        total += profile / np.median(profile)
-        used += 1
-    return (float(heights[int(np.argmax(total))]) if used else float(heights[0])), used
+    features at all, so the points stop short of them. In each photo the footprint's outline, lifted to the
+    right height, lies on an edge (the face against the sides, the background or the floor); each photo's
+    profile, divided by its median, is summed and the best candidate wins. The points' outline lies outside
+    the object's by about their noise; a top rim, seen all round, still matches at its height, but a bottom
+    rim, seen only at its front, then matches too high. So the outline is tried moved outward by each of
+    ``offsets`` (world units, negative inward; ``offset_outline``) and the best pair of offset and height
+    wins. Returns the height and how many photos voted (none: the first candidate)."""
+    base = footprint_outline(xyz, axes)
+    best, height, used = -np.inf, float(heights[0]), 0
+    for offset in offsets:
+        outline = offset_outline(base, float(offset))
+        total, voted = np.zeros(len(heights)), 0
+        for gradient, project in views:
+            profile = outline_edge_profile(gradient, project, outline, axes, heights)
+            if not np.all(np.isfinite(profile)) or np.median(profile) <= 0:
+                continue
+            total += profile / np.median(profile)
+            voted += 1
+        k = int(np.argmax(total))
+        if voted and total[k] / voted > best:
+            best, height, used = total[k] / voted, float(heights[k]), voted
+    return height, used
 
 
 def photo_views(rec, photo_dir: Path) -> list[tuple[tuple, Callable]]:
@@ -918,7 +936,8 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
     if options.silhouette_reach > 0:
         views, reach = photo_views(rec, photo_dir), options.silhouette_reach * (hi[1] - lo[1])
         top, voted = outline_height(views, xyz, axes, np.linspace(lo[1], lo[1] - reach, 121))
-        bottom = hi[1] if plane is not None else outline_height(views, xyz, axes, np.linspace(hi[1], hi[1] + reach, 121))[0]
+        bottom = hi[1] if plane is not None else outline_height(  # offsets: the points' noise is within the tolerance
+            views, xyz, axes, np.linspace(hi[1], hi[1] + reach, 121), tolerance * np.linspace(-1.0, 0.5, 7))[0]
         progress(f"silhouette: top {(lo[1] - top) / (hi[1] - lo[1]):.1%} of the points' height above their highest"
                  + ("" if plane is not None else f", bottom {(bottom - hi[1]) / (hi[1] - lo[1]):.1%} below their lowest")
                  + f", from the outline in {voted} photos")
