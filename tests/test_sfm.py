@@ -99,6 +99,14 @@ def test_every_photo_reconstructs_with_progress_shown(built):
     assert any(m.startswith("mapping: registered 30/30 photos") for m in built["messages"])
 
 
+def test_the_same_photos_build_the_same_model_twice(built):
+    again = build_sfm_model(built["root"] / "box", "box", scale_length=max(SIZE), progress=lambda m: None)
+    first = built["box"][1]
+    assert np.array_equal(again.model.points, first.model.points)
+    assert np.array_equal(again.model.descriptors, first.model.descriptors)
+    assert again.scale == first.scale and again.focal == first.focal
+
+
 def test_the_box_photos_exif_focal_length_is_used_and_held(built):
     assert "camera: focal 800.0 px from EXIF FocalLength and FocalPlaneXResolution (held fixed)" in built["messages"]
     assert built["box"][1].focal == pytest.approx(800.0, rel=1e-9)

@@ -244,6 +244,7 @@ def reconstruct(db_path: Path, photo_dir: Path, out_dir: Path, refine_focal: boo
         n = db.num_images()
     pipeline = pycolmap.IncrementalPipelineOptions()
     pipeline.random_seed = options.seed
+    pipeline.num_threads = 1  # reproducible: threaded mapping gave 1098 and 1309 points from one photo set; as fast
     pipeline.min_model_size = 3
     # a small object in each photo gives a few hundred features, not COLMAP's usual thousands
     pipeline.mapper.init_min_num_inliers = options.min_pair_inliers
