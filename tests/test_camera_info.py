@@ -150,7 +150,9 @@ def test_a_stereo_cameras_raw_stream_gives_the_poses_of_its_rectified_image_in_p
     for want, got, naive in zip(on_rectified, on_raw, ignoring_r):
         assert [o.model for o in got] == [o.model for o in want] == [o.model for o in naive] and want
         worst = max(np.abs(np.subtract(g.tvec, w.tvec)).max() for g, w in zip(got, want))
-        assert worst < 0.004, worst  # metres, at 0.6 m: resampled, not identical pixels
+        # resampled, not identical pixels: within 1% of the distance (measured 0.8-4.8 mm at 0.6 m, the worst
+        # on an AVX2 machine, over the 4 mm that held where this test was written), where ignoring R is 13.7 mm off
+        assert all(np.linalg.norm(np.subtract(g.tvec, w.tvec)) < 0.01 * np.linalg.norm(w.tvec) for g, w in zip(got, want))
         assert max(np.abs(np.subtract(n.tvec, w.tvec)).max() for n, w in zip(naive, want)) > 2 * worst
     # the graph's extraction process gets the camera (raw K and R too) from the launcher
     results = Launch("--source", f"images:{raw_dir}", "--models", demo.models, "--camera", path).results()

@@ -98,9 +98,13 @@ def wait_for_tokens(session, names, timeout=60):
 
 
 def in_process(models, camera, images, seed=0):
+    return in_process_images(models, camera, [read_image(str(p)) for p in images], seed)
+
+
+def in_process_images(models, camera, images, seed=0):
     db, _ = load_database(models)
     detector = Detector(db, camera, __import__("common.detect.config", fromlist=["DetectorConfig"]).DetectorConfig(seed=seed))
-    return [detector.detect(read_image(str(p))).objects for p in images]
+    return [detector.detect(image).objects for image in images]
 
 
 def assert_same(graph_results, reference):

@@ -29,7 +29,7 @@ from launcher.demo import ensure_demo
 from launcher.graph import free_endpoint
 from stages.node import session_config
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
-from test_graph import Launch
+from test_graph import Launch, assert_same, in_process_images
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "recordings" / "demo.mcap"
@@ -156,13 +156,37 @@ def test_a_recorder_killed_mid_run_leaves_every_complete_chunk_readable(tmp_path
     assert all(decode(r.data) is not None for r in ours if r.encoding == MSGPACK)
 
 
-def test_the_sample_recording_replays_to_its_recorded_detections():
+def detect_recorded_frames(path) -> list:
+    """The recording's frames, in frame order, detected in process with the demo's models and camera."""
+    from common.detect.camera import Camera
+    from common.detect.features import decode_image
+    frames = sorted(recorded(path, "moped/Frame"), key=lambda f: f.frame_id)
+    return in_process_images(ensure_demo().models, Camera(700.0, 700.0, 320.0, 240.0),
+                             [decode_image(f.data, f.name) for f in frames])
+
+
+def assert_close_to_recorded(results, path, t_rel: float = 0.01, r_tol_deg: float = 2.0):
+    """The recorded detections, made by this code on another machine: the same objects, each position within
+    ``t_rel`` of its distance and each rotation within ``r_tol_deg`` degrees. SIFT's and faiss' vector code
+    differ between CPUs (AVX-512 and AVX2), so their floats, and the detections after them, are not bit-equal
+    across machines (measured: a card 0.58 m away 2.8 mm deeper, 0.4 degrees)."""
+    want = [detection_json(d) for d in sorted(recorded(path, "moped/Detections"), key=lambda d: d.frame_id)]
+    got = objects(results)
+    assert [[o["model"] for o in f] for f in got] == [[o["model"] for o in f] for f in want]
+    for g, w in ((g, w) for gf, wf in zip(got, want) for g, w in zip(gf, wf)):
+        assert np.linalg.norm(np.subtract(g["t"], w["t"])) < t_rel * np.linalg.norm(w["t"]), (g, w)
+        angle = np.degrees(2 * np.arccos(min(1.0, abs(float(np.dot(g["q"], w["q"]))))))
+        assert angle < r_tol_deg, (g, w)
+
+
+def test_the_sample_recording_replays_to_the_in_process_detections_of_its_frames_and_near_its_recorded_ones():
     demo = ensure_demo()
     results = Launch("--source", f"mcap:{SAMPLE}", "--models", demo.models, *DEMO_CAMERA).results()
     detections = sorted(recorded(SAMPLE, "moped/Detections"), key=lambda d: d.frame_id)
     assert len(results) == len(detections) == 3
     assert [r["image"] for r in results] == [d.name for d in detections]
-    assert objects(results) == [detection_json(d) for d in detections]
+    assert_same(results, detect_recorded_frames(SAMPLE))
+    assert_close_to_recorded(results, SAMPLE)
 
 
 VIEW_TYPES = {"/moped/image": "foxglove.CompressedImage", "/moped/camera_calibration": "foxglove.CameraCalibration",
@@ -251,7 +275,7 @@ def copy_dataflow_messages(writer, change=lambda data: data):
 
 def test_an_older_recording_with_json_views_stays_readable(tmp_path, capsys):
     """A recording of an earlier build (Foxglove views as JSON with Foxglove's JSON schemas): trace info says
-    so, and its frames still drive a graph to the recorded detections."""
+    so, and its frames still drive a graph to their in-process detections, near the recorded ones."""
     from mcap.writer import Writer
     old = tmp_path / "old.mcap"
     with open(old, "wb") as out:
@@ -276,8 +300,8 @@ def test_an_older_recording_with_json_views_stays_readable(tmp_path, capsys):
     assert "foxglove views: json (older recording)" in text and "/moped/image" in text
     demo = ensure_demo()
     results = Launch("--source", f"mcap:{old}", "--models", demo.models, *DEMO_CAMERA).results()
-    assert objects(results) == [detection_json(d) for d in sorted(recorded(SAMPLE, "moped/Detections"),
-                                                                  key=lambda d: d.frame_id)]
+    assert_same(results, detect_recorded_frames(SAMPLE))
+    assert_close_to_recorded(results, SAMPLE)
 
 
 def test_a_recording_of_the_previous_schema_version_is_refused_in_one_line(tmp_path, capsys):
