@@ -6,6 +6,7 @@ mid-pipeline topic), survive its recorder being killed, and carry Foxglove views
 foxglove-sdk publishes (stored in the file); recordings with the older JSON views stay readable.
 """
 import base64
+import functools
 import json
 import os
 import signal
@@ -22,6 +23,7 @@ import pytest
 import zenoh
 from mcap.reader import NonSeekingReader, make_reader
 
+from common.detect.geometry import quaternion_to_matrix, rotation_angle_deg
 from common.wire.messages import SCHEMA_VERSION, Detections, decode
 from common.recording.mcap_file import MSGPACK, RecordingReader, message_schema, trace_info
 from launcher.cli import main
@@ -156,13 +158,14 @@ def test_a_recorder_killed_mid_run_leaves_every_complete_chunk_readable(tmp_path
     assert all(decode(r.data) is not None for r in ours if r.encoding == MSGPACK)
 
 
+@functools.cache
 def detect_recorded_frames(path) -> list:
-    """The recording's frames, in frame order, detected in process with the demo's models and camera."""
-    from common.detect.camera import Camera
+    """The recording's frames, in frame order, detected in process with the demo's models and camera (once:
+    two tests compare with it)."""
     from common.detect.features import decode_image
     frames = sorted(recorded(path, "moped/Frame"), key=lambda f: f.frame_id)
-    return in_process_images(ensure_demo().models, Camera(700.0, 700.0, 320.0, 240.0),
-                             [decode_image(f.data, f.name) for f in frames])
+    demo = ensure_demo()
+    return in_process_images(demo.models, demo.camera, [decode_image(f.data, f.name) for f in frames])
 
 
 def assert_close_to_recorded(results, path, t_rel: float = 0.01, r_tol_deg: float = 2.0):
@@ -175,8 +178,7 @@ def assert_close_to_recorded(results, path, t_rel: float = 0.01, r_tol_deg: floa
     assert [[o["model"] for o in f] for f in got] == [[o["model"] for o in f] for f in want]
     for g, w in ((g, w) for gf, wf in zip(got, want) for g, w in zip(gf, wf)):
         assert np.linalg.norm(np.subtract(g["t"], w["t"])) < t_rel * np.linalg.norm(w["t"]), (g, w)
-        angle = np.degrees(2 * np.arccos(min(1.0, abs(float(np.dot(g["q"], w["q"]))))))
-        assert angle < r_tol_deg, (g, w)
+        assert rotation_angle_deg(quaternion_to_matrix(g["q"]), quaternion_to_matrix(w["q"])) < r_tol_deg, (g, w)
 
 
 def test_the_sample_recording_replays_to_the_in_process_detections_of_its_frames_and_near_its_recorded_ones():
