@@ -98,7 +98,12 @@ def wait_for_tokens(session, names, timeout=60):
 
 
 def in_process(models, camera, images, seed=0):
-    return in_process_images(models, camera, [read_image(str(p)) for p in images], seed)
+    """The in-process detections of image files; a file linked under several names is detected once, since
+    detection keeps no state from frame to frame (``test_soak`` asserts it)."""
+    files = [Path(p).resolve() for p in images]
+    unique = list(dict.fromkeys(files))
+    found = dict(zip(unique, in_process_images(models, camera, [read_image(str(p)) for p in unique], seed)))
+    return [found[f] for f in files]
 
 
 def in_process_images(models, camera, images, seed=0):

@@ -13,8 +13,9 @@ kept when ``pose.pose_uncertainty`` leaves its position within ``max_position_si
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from scipy.spatial import cKDTree
 
 from common.detect.config import RansacConfig, VerificationConfig
 from common.detect.features import Features
@@ -22,6 +23,9 @@ from common.detect.geometry import project_points, reprojection_errors_sq
 from common.detect.matching import Matches
 from common.detect.pose import Hypothesis, consensus_refine, pose_uncertainty
 from common.models.database import ModelDatabase, normalized_descriptors
+
+if TYPE_CHECKING:  # scipy.spatial takes ~260 ms to import, in every stage process: it is imported when used
+    from scipy.spatial import cKDTree
 
 PAIR_CHUNK = 65_536  # pairs whose descriptor distances are computed at once (65k x 128 floats: 32 MiB)
 
@@ -49,6 +53,7 @@ def guided_matches(keypoints: cKDTree, unit: np.ndarray, db: ModelDatabase, h: H
     front = np.nonzero(z > 0)[0]
     if len(front) == 0:
         return none
+    from scipy.spatial import cKDTree
     pairs = keypoints.sparse_distance_matrix(cKDTree(uv[front]), radius, output_type="ndarray")
     query = pairs["i"].astype(np.int64)
     keep = ~matched[query]
@@ -112,6 +117,7 @@ class GuidedSearch:
 
     def get(self) -> tuple[cKDTree, np.ndarray]:
         if self._made is None:
+            from scipy.spatial import cKDTree
             self._made = cKDTree(self.features.xy), normalized_descriptors(self.features.descriptors)
         return self._made
 
