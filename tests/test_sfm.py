@@ -20,8 +20,9 @@ from common.models.database import ModelDatabase
 from common.detect.pipeline import Detector
 from common.scenes.render import Box, Cylinder, Placement, orbit_poses, render_objects, table_texture, tabletop_photo
 from common.detect.features import Features
-from common.models.sfm import (SfmError, background_planes, build_sfm_model, exif_focal_px, image_gradient,
-                               masked, outline_height, parse_scale_points_spec, photos_down, picked_distance)
+from common.models.sfm import (SfmError, background_planes, bounding_box, build_sfm_model, exif_focal_px,
+                               image_gradient, masked, outline_height, parse_scale_points_spec, photos_down,
+                               picked_distance, round_footprint, upright_sides_down)
 from common.scenes.synthetic import background, card_texture
 from launcher.cli import main
 from test_builders import pose_errors, scene_poses
@@ -297,6 +298,61 @@ def test_a_cans_bottom_on_a_plain_floor_is_found_at_its_rim_where_its_points_are
     assert outline_height(views, xyz, np.eye(3), bottoms)[0] - HEIGHT / 2 < -0.0012
     bottom, _ = outline_height(views, xyz, np.eye(3), bottoms, 0.004 * 0.4 * np.linspace(-1.0, 0.5, 7))
     assert abs(bottom - HEIGHT / 2) < 0.0007, bottom
+
+
+def test_a_cans_box_is_centred_on_its_axis_where_a_sector_of_its_label_gives_no_points():
+    """A can's label without points over 100 degrees (a plain sector of its print): the extremes of its
+    points miss that side by millimetres, the circle they lie on does not, and the box is centred on the
+    axis within 0.3 mm. A box's side points lie on no circle."""
+    xyz = label_points(0.0007)
+    angle = np.arctan2(xyz[:, 2], xyz[:, 0])
+    xyz = xyz[(angle < 0.3) | (angle > 0.3 + np.radians(100))] + [0.01, 0.0, -0.02]
+    lo, hi = bounding_box(xyz, np.eye(3), None, 0.01, 0.004)
+    assert np.linalg.norm((lo + hi)[[0, 2]] / 2 - [0.01, -0.02]) < 0.0003, (lo, hi)
+    assert np.all(np.abs(hi - lo)[[0, 2]] - 2 * RADIUS < 0.0005)
+    extremes = np.quantile(xyz, [0.01, 0.99], axis=0).mean(0)[[0, 2]]
+    assert np.linalg.norm(extremes - [0.01, -0.02]) > 0.002
+    rng = np.random.default_rng(1)
+    footprint = rng.uniform(-1, 1, (800, 2)) * [0.04, 0.03]  # a 80 x 60 mm box: its sides x = +-40, z = +-30 mm
+    side = rng.integers(0, 4, 800)
+    footprint[side == 0, 0], footprint[side == 1, 0], footprint[side == 2, 1], footprint[side == 3, 1] = 0.04, -0.04, 0.03, -0.03
+    assert round_footprint(footprint + rng.normal(0, 0.0005, footprint.shape), 0.002) is None
+
+
+def upright_points(shape: str, tilt_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """2000 points, 0.5 mm noisy, on a can's side and top or a box's four sides and top, or on a rounded
+    blob (an ellipsoid's upper three quarters), its up axis tilted ``tilt_deg`` from y; and its true down."""
+    rng = np.random.default_rng(2)
+    if shape == "can":
+        a, y = rng.uniform(0, 2 * np.pi, 1500), rng.uniform(-HEIGHT / 2, HEIGHT / 2, 1500)
+        r, b = RADIUS * np.sqrt(rng.uniform(0, 1, 500)), rng.uniform(0, 2 * np.pi, 500)
+        p = np.vstack([np.column_stack([RADIUS * np.cos(a), y, RADIUS * np.sin(a)]),
+                       np.column_stack([r * np.cos(b), np.full(500, -HEIGHT / 2), r * np.sin(b)])])
+    elif shape == "box":
+        p = rng.uniform(-1, 1, (2000, 3)) * np.array(SIZE) / 2
+        face = rng.integers(0, 5, 2000)
+        for k, axis in enumerate((0, 0, 2, 2)):
+            p[face == k, axis] = (-1) ** k * SIZE[axis] / 2
+        p[face == 4, 1] = -SIZE[1] / 2
+    else:
+        v = rng.normal(size=(2000, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        p = v[v[:, 1] < 0.5] * [0.05, 0.04, 0.06]
+    R = rvec_to_matrix(np.radians([tilt_deg, 0.0, tilt_deg / 2]))
+    return (p + rng.normal(0, 0.0005, p.shape)) @ R.T, R[:, 1]
+
+
+@pytest.mark.parametrize("shape", ["can", "box"])
+def test_an_upright_cans_axis_or_boxs_faces_give_down_within_0_1_deg_where_the_photos_leave_it_1_5_off(shape):
+    """No floor, and the photos' down 1.5 degrees off: ``upright_sides_down`` gives the object's own down
+    from its cylinder or its side faces, within 0.1 degree; a rounded blob's sides give none."""
+    xyz, down = upright_points(shape, 1.5)
+    lo, hi = bounding_box(xyz, np.eye(3), None, 0.01, 0.004)
+    found, _ = upright_sides_down(xyz, np.eye(3), lo, hi, 0.002)
+    assert np.degrees(np.arccos(min(1.0, found @ down))) < 0.1
+    blob = upright_points("blob", 1.5)[0]
+    lo, hi = bounding_box(blob, np.eye(3), None, 0.01, 0.004)
+    assert upright_sides_down(blob, np.eye(3), lo, hi, 0.002) is None
 
 
 # the box's longest edge (0.16 m, along x): its top front one, from the top front left to the top front right corner

@@ -16,11 +16,14 @@ side), drops the background and puts the points in the object's frame, metric:
   other point on one side; a face of the object has the rest of the object behind it), then the connected
   group of points where the photos look (``object_mask``): other objects and stray points fall away.
 - y points down: along the floor's normal, away from the cameras (without a floor: the direction most
-  nearly perpendicular to every photo's image-right axis, ``photos_down``); z and x lie along the sides of
+  nearly perpendicular to every photo's image-right axis, ``photos_down``, then square to the object's own
+  upright sides where it has them: a can's cylinder axis or a box's side faces, ``upright_sides_down``);
+  z and x lie along the sides of
   the smallest rectangle around the points' footprint, z the side pointing most nearly away from the first
   photo's camera, x = y cross z. So the identity rotation shows the object about as the first photo does,
   upright.
-- origin at the centre of the object's bounding box in those axes: the points' box, its top (and, without
+- origin at the centre of the object's bounding box in those axes: the points' box (a round footprint's
+  around the circle its side points lie on, ``round_footprint``), its top (and, without
   a floor, its bottom) moved out to where the footprint's outline lies on an edge in the photos
   (``outline_height``: texture stops short of the rims, a plain top has no features), the bottom on the floor.
 - scale: ``scale_length`` is the true length of the longest bounding-box edge, or ArUco markers of known
@@ -42,6 +45,7 @@ import numpy as np
 from common.detect.camera import Camera
 from common.detect.config import ExtractionConfig
 from common.detect.features import Features, extract_features, read_image, to_gray
+from common.detect.geometry import rvec_to_matrix
 from common.models.database import Model
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
@@ -296,6 +300,7 @@ def self_calibrate(rec, progress: Callable[[str], None], start: tuple[float, flo
         ba = pycolmap.BundleAdjustmentOptions()
         ba.refine_focal_length = True
         ba.print_summary = False  # COLMAP's report goes to stderr whatever its log level
+        ba.ceres.solver_options.num_threads = 1  # reproducible: threaded, one photo set's scale varied by 1.2%
         pycolmap.bundle_adjustment(trial, ba)
         tries.append((trial.compute_mean_reprojection_error(), trial.cameras[camera_id].mean_focal_length(), trial))
     focals = [f for _, f, _ in tries]
@@ -513,15 +518,105 @@ def side_position(c: np.ndarray, edge: float, band: float) -> float:
     return float(grid[int(np.argmax(density))])
 
 
+def round_footprint(uv: np.ndarray, tolerance: float) -> tuple[np.ndarray, float] | None:
+    """The circle (centre, radius) the 2D points ``uv`` (N, 2) of an upright round side lie on, or None
+    when they do not: 90% of them within ``tolerance`` of it, over at least half the turn. Any arc fixes a
+    circle's centre, while the points' extremes miss a side where the print gives no points (measured: a
+    can's box 3.3-3.7 mm off centre). A box's side points lie 0 to 41% of its half side off any circle."""
+    from scipy.optimize import least_squares
+    if len(uv) < 20:
+        return None
+    A = np.column_stack([2 * uv, np.ones(len(uv))])  # |p - c|^2 = r^2, linear in (c, r^2 - |c|^2) (Kasa)
+    (cx, cy, k), *_ = np.linalg.lstsq(A, (uv ** 2).sum(1), rcond=None)
+    start = np.array([cx, cy, np.sqrt(max(k + cx * cx + cy * cy, 1e-12))])
+    fit = least_squares(lambda v: np.linalg.norm(uv - v[:2], axis=1) - v[2], start, loss="soft_l1",
+                        f_scale=tolerance / 2)
+    centre, radius = fit.x[:2], abs(fit.x[2])
+    d = uv - centre
+    turn = np.histogram(np.arctan2(d[:, 1], d[:, 0]), bins=12, range=(-np.pi, np.pi))[0] > 0
+    if np.percentile(np.abs(np.linalg.norm(d, axis=1) - radius), 90) > tolerance or turn.sum() < 6:
+        return None
+    return centre, float(radius)
+
+
+def side_band(c: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin: float = 0.1) -> np.ndarray:
+    """Which points (``c``: coordinates in the object axes, y down) lie on the object's sides: lower than
+    its top ``lo[1]`` and higher than its bottom ``hi[1]`` by more than ``margin`` of its height."""
+    h = hi[1] - lo[1]
+    return (c[:, 1] > lo[1] + margin * h) & (c[:, 1] < hi[1] - margin * h)
+
+
+def cylinder_axis(c: np.ndarray, circle: tuple[np.ndarray, float], tolerance: float) -> np.ndarray | None:
+    """The axis (unit, in the object axes) of the cylinder the side points ``c`` lie on (least squares of
+    their distance to it, from the upright ``circle`` (x, z centre, radius)), or None when they lie farther
+    than ``tolerance / 2`` from it (rms)."""
+    from scipy.optimize import least_squares
+    mid = float(np.mean(c[:, 1]))
+
+    def radial(v):
+        q = (c - [v[2], mid, v[3]]) @ rvec_to_matrix(np.array([v[0], 0.0, v[1]]))
+        return np.hypot(q[:, 0], q[:, 2]) - v[4]
+
+    fit = least_squares(radial, [0.0, 0.0, *circle[0], circle[1]], loss="soft_l1", f_scale=tolerance / 2)
+    if np.sqrt(np.mean(fit.fun ** 2)) > tolerance / 2:
+        return None
+    return rvec_to_matrix(np.array([fit.x[0], 0.0, fit.x[1]])) @ np.array([0.0, 1.0, 0.0])
+
+
+def face_normals(c: np.ndarray, lo: np.ndarray, hi: np.ndarray, tolerance: float) -> np.ndarray | None:
+    """The normals (rows, in the object axes) of the flat side faces at the box's sides x = lo, hi and
+    z = lo, hi: a plane through the side points within ``2 tolerance`` of each and away from its edges,
+    or None when any face with 30 such points is not flat (rms over ``tolerance / 2``) or no face along x
+    or none along z has them."""
+    side, normals, along = side_band(c, lo, hi), [], set()
+    for k, other in ((0, 2), (2, 0)):
+        span = hi[other] - lo[other]
+        inner = side & (c[:, other] > lo[other] + 0.1 * span) & (c[:, other] < hi[other] - 0.1 * span)
+        for edge in (lo[k], hi[k]):
+            q = c[inner & (np.abs(c[:, k] - edge) < 2 * tolerance)]
+            if len(q) < 30:
+                continue
+            w, v = np.linalg.eigh(np.cov(q.T))
+            if np.sqrt(w[0]) > tolerance / 2:
+                return None
+            normals.append(v[:, 0])
+            along.add(k)
+    return np.array(normals) if along == {0, 2} else None
+
+
+def upright_sides_down(xyz: np.ndarray, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                       tolerance: float) -> tuple[np.ndarray, str] | None:
+    """The down direction (unit, world) square to the object's own upright sides, and which sides gave it:
+    a round object's cylinder axis (``cylinder_axis``), or the direction square to a box's side faces
+    (``face_normals``); None when the sides are neither, or are more than 5 degrees (more than a hand's
+    roll) off the current ``axes[1]``. A cylinder's axis or a face's plane is fitted to hundreds of
+    points, while the photos' roll leaves their down up to 1.5 degrees off (measured on a plain floor)."""
+    c = xyz @ axes.T
+    side = side_band(c, lo, hi)
+    circle = round_footprint(c[side][:, [0, 2]], tolerance)
+    if circle is not None:
+        axis, source = cylinder_axis(c[side], circle, tolerance), "the cylinder's axis"
+    else:
+        normals, source = face_normals(c, lo, hi, tolerance), "square to the side faces"
+        axis = None if normals is None else np.linalg.eigh(normals.T @ normals)[1][:, 0]
+    if axis is None or abs(axis[1]) < np.cos(np.radians(5.0)):
+        return None
+    return axes.T @ (axis * np.sign(axis[1])), source
+
+
 def bounding_box(xyz: np.ndarray, axes: np.ndarray, plane, quantile: float,
                  band: float) -> tuple[np.ndarray, np.ndarray]:
     """The points' bounding box in the object axes (min, max corners): its sides along x and z where the
-    points pile up near their ``quantile`` and ``1 - quantile`` points (``side_position``), the top at
-    the ``quantile`` point, the bottom on the plane when there is one."""
+    points pile up near their ``quantile`` and ``1 - quantile`` points (``side_position``), or around the
+    circle the side's points lie on when it is round (``round_footprint`` of the ``side_band``); the top
+    at the ``quantile`` point, the bottom on the plane when there is one."""
     c = xyz @ axes.T
     lo, hi = np.quantile(c, [quantile, 1 - quantile], axis=0)
     for k in (0, 2):
         lo[k], hi[k] = side_position(c[:, k], lo[k], band), side_position(c[:, k], hi[k], band)
+    circle = round_footprint(c[side_band(c, lo, hi)][:, [0, 2]], band / 2)
+    if circle is not None:
+        (lo[0], lo[2]), (hi[0], hi[2]) = circle[0] - circle[1], circle[0] + circle[1]
     if plane is not None:  # the plane's height along y, at the points' centre
         centre = xyz.mean(0)
         hi[1] = centre @ axes[1] - (centre @ plane[0] + plane[1]) / (axes[1] @ plane[0])
@@ -932,6 +1027,17 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
     down = plane[0] if plane is not None else photo_down
     axes = object_axes(xyz, down, first[0][2], options.quantile)
     lo, hi = bounding_box(xyz, axes, plane, options.quantile, 2 * tolerance)
+    upright = None
+    for _ in range(0 if plane is not None else 2):  # no floor: the object's upright sides, where it has them
+        sides = upright_sides_down(xyz, axes, lo, hi, tolerance)
+        if sides is None:
+            break
+        down, upright = sides
+        axes = object_axes(xyz, down, first[0][2], options.quantile)
+        lo, hi = bounding_box(xyz, axes, plane, options.quantile, 2 * tolerance)
+    if upright is not None:
+        progress(f"up: {upright}, {np.degrees(np.arccos(min(1.0, float(down @ photo_down)))):.2f} deg from "
+                 "the photos' upright")
     inside = np.all((xyz @ axes.T > lo - tolerance) & (xyz @ axes.T < hi + tolerance), axis=1)
     xyz, desc = xyz[inside], [d for d, k in zip(desc, inside) if k]
     if options.silhouette_reach > 0:
