@@ -21,7 +21,7 @@ from common.recording.mcap_file import (MSGPACK, REPLAYABLE, Recorded, Recorder,
                                         percentiles, trace_info)
 from common.wire.messages import GraphInfo, MessageError, decode, restamp
 from common.wire.topics import Topics
-from stages.node import ConnectError, graph_info, open_client
+from stages.node import CONNECT_WAIT_S, ConnectError, graph_info, open_client
 
 
 def log(text: str) -> None:
@@ -46,11 +46,12 @@ def start_recording(session: zenoh.Session, out: str, prefix: str, topics: list[
     return LiveRecording(session, keys, Recorder(out, models, camera, metadata))
 
 
-def _open_client(endpoint: str, credentials: str | None) -> zenoh.Session:
+def _open_client(args) -> zenoh.Session:
+    """The client session to the graph that ``add_connect_options``' arguments name, or one line and exit 2."""
     from common.wire.access import AccessError
     from launcher.cli import fail
     try:
-        return open_client(endpoint, credentials)
+        return open_client(args.connect, args.credentials, args.connect_wait)
     except (AccessError, ConnectError) as exc:
         fail(str(exc))
 
@@ -99,7 +100,7 @@ def cmd_record(args) -> int:
     except RecordingError as exc:
         fail(str(exc))
     stop = _until_signal()
-    session = _open_client(args.connect, args.credentials)
+    session = _open_client(args)
     try:
         try:
             live = start_recording(session, args.out, args.prefix, args.topics, models, camera)
@@ -135,7 +136,7 @@ def cmd_replay(args) -> int:
     if not Path(args.file).is_file():
         fail(f"recording {args.file}: no such file")
     stop = _until_signal()
-    session, viewer = _open_client(args.connect, args.credentials), None
+    session, viewer = _open_client(args), None
     try:
         try:
             graph = graph_info(session, args.prefix, wait_s=3.0)
@@ -218,11 +219,18 @@ def cmd_trace_info(args) -> int:
     return 0
 
 
+def add_connect_options(p) -> None:
+    """How ``record`` and ``replay`` reach the running graph."""
+    p.add_argument("--connect", default="tcp/127.0.0.1:7450", help="the graph's router endpoint")
+    p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
+    p.add_argument("--connect-wait", type=float, default=CONNECT_WAIT_S, metavar="S",
+                   help=f"keep trying to reach the graph for S seconds, with back-off (default {CONNECT_WAIT_S:g})")
+
+
 def add_commands(sub) -> None:
     p = sub.add_parser("record", help="record a running graph's messages to an mcap file")
     p.add_argument("out", metavar="OUT.mcap")
-    p.add_argument("--connect", default="tcp/127.0.0.1:7450", help="the graph's router endpoint")
-    p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
+    add_connect_options(p)
     p.add_argument("--prefix", default="moped/")
     p.add_argument("--topics", nargs="+", default=[], metavar="PATTERN",
                    help="zenoh key expressions to record (default: PREFIX**)")
@@ -236,8 +244,7 @@ def add_commands(sub) -> None:
 
     p = sub.add_parser("replay", help="publish a recording's messages into a running graph")
     p.add_argument("file", metavar="IN.mcap")
-    p.add_argument("--connect", default="tcp/127.0.0.1:7450", help="the graph's router endpoint")
-    p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
+    add_connect_options(p)
     p.add_argument("--prefix", default="moped/", help="the graph's topic prefix (where it reports finished frames)")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("-r", "--rate", type=float, default=1.0,

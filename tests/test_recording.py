@@ -353,7 +353,8 @@ def test_bad_input_gets_one_line_naming_it(tmp_path, capsys):
              (["replay", str(tmp_path / "missing.mcap")], "no such file"),
              (["launch", "--source", f"mcap:{garbage}", "--models", "x", *DEMO_CAMERA], str(garbage)),
              (["record", str(tmp_path / "x.mcap"), "--topics", "a//b"], "--topics 'a//b': not a zenoh key"),
-             (["record", str(tmp_path / "x.mcap"), "--connect", "tcp/127.0.0.1:1"], "cannot connect to tcp/127.0.0.1:1")]
+             (["record", str(tmp_path / "x.mcap"), "--connect", "tcp/127.0.0.1:1", "--connect-wait", "1"],
+              "cannot connect to tcp/127.0.0.1:1 within 1 s")]
     for argv, text in cases:
         with pytest.raises(SystemExit) as exc:
             main(argv)
