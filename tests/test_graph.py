@@ -97,13 +97,26 @@ def wait_for_tokens(session, names, timeout=60):
         time.sleep(0.05)
 
 
+REFERENCE: dict = {}  # the in-process detections already made in this test run, by what they depend on
+
+
+def files_state(path) -> tuple:
+    """What a file, or a folder's files, are now (names, sizes, modification times)."""
+    path = Path(path)
+    files = sorted(path.rglob("*")) if path.is_dir() else [path]
+    return tuple((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files if f.is_file())
+
+
 def in_process(models, camera, images, seed=0):
-    """The in-process detections of image files; a file linked under several names is detected once, since
+    """The in-process detections of image files. Each file is detected once in a test run, however many
+    names link to it and however many tests compare with it, as long as it and the models are unchanged:
     detection keeps no state from frame to frame (``test_soak`` asserts it)."""
-    files = [Path(p).resolve() for p in images]
-    unique = list(dict.fromkeys(files))
-    found = dict(zip(unique, in_process_images(models, camera, [read_image(str(p)) for p in unique], seed)))
-    return [found[f] for f in files]
+    given = (files_state(models), repr(camera), seed)
+    keys = [given + files_state(Path(p).resolve()) for p in images]
+    todo = list(dict.fromkeys(k for k in keys if k not in REFERENCE))
+    if todo:
+        REFERENCE.update(zip(todo, in_process_images(models, camera, [read_image(k[-1][0]) for k in todo], seed)))
+    return [REFERENCE[k] for k in keys]
 
 
 def in_process_images(models, camera, images, seed=0):

@@ -58,14 +58,14 @@ def test_the_graph_gives_identical_results_with_shared_memory_buffers_zenoh_and_
     images, camera = soak_images(tmp_path, 1.0)
     models = ensure_demo().models
     flow = dataflow_file(tmp_path / "dataflow.yaml", window=4, extractors=2)
-    results, ways = {}, {}
+    results, ways, want = {}, {}, in_process(models, camera, images)
     for mode in ("buffers", "zenoh", "off"):
         r = soak(len(images), images, camera, models, window=4, warmup=0, sample_every=100, report_every=1000,
                  dataflow=str(flow), raw=True, shared_memory=mode)
         assert r.exit_code == 0 and (r.completed, r.dropped) == (len(images), []), "\n".join(r.stderr)
         results[mode] = objects_by_image(r)
         ways[mode] = [line for line in r.stderr if "]: large messages (" in line]
-        assert_same([r.first_printed[str(p)] for p in images], in_process(models, camera, images))
+        assert_same([r.first_printed[str(p)] for p in images], want)
     assert results["buffers"] == results["zenoh"] == results["off"]
     extraction = [w for w in ways["buffers"] if w.startswith("moped[extraction.")]
     assert len(extraction) == 2 and all(" 0 over the network" in w for w in extraction), ways["buffers"]
