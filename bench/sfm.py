@@ -409,16 +409,19 @@ def report(results: dict, elapsed_s: float) -> str:
              "## Targets", "", "| measure | target | result | met |", "|---|---|---|---|"]
     scale = max((abs(r["scale_error"]) for r in done), default=None)
     surface_mm = max((r["surface_mm_p90"] for r in done), default=None)
-    origin_mm = max((r["origin_mm"] for r in done), default=None)
-    frame_deg = max((r["frame_deg"] for r in done), default=None)
+    frame = {}  # worst origin and axes, per group of kinds
+    for group, kinds in (("boxes and cans", ("box", "can")), ("blobs", ("blob",))):
+        of_kind = [r for r in done if r["kind"] in kinds]
+        frame[group] = (max((r["origin_mm"] for r in of_kind), default=None),
+                        max((r["frame_deg"] for r in of_kind), default=None))
     build_s = max((r["build_s"] for r in builds), default=None)
     t = tally(frames["sfm"])
     rows = [("scale error (worst object)", "<= 1%", _fmt(scale, ".2%"), scale is not None and scale <= 0.01),
             ("frame consistent: one similarity puts the model's points on the true surface (worst object, 90% "
              "of its points within)", "2 mm", f"{_fmt(surface_mm, '.1f')} mm", surface_mm is not None and surface_mm <= 2),
-            ("frame as specified: the model's origin and axes against the ones `true_frame` gives the true object "
-             "(worst origin, worst axes)", "2 mm, 0.5 deg", f"{_fmt(origin_mm, '.1f')} mm, {_fmt(frame_deg, '.2f')} deg",
-             origin_mm is not None and origin_mm <= 2 and frame_deg <= 0.5),
+            *((f"frame as specified, {group}: the model's origin and axes against the ones `true_frame` gives the "
+               "true object (worst origin, worst axes)", "2 mm, 0.5 deg", f"{_fmt(mm, '.1f')} mm, {_fmt(deg, '.2f')} deg",
+               mm is not None and mm <= 2 and deg <= 0.5) for group, (mm, deg) in frame.items()),
             ("detection recall at 1 cm / 3 deg", ">= 0.9", f"{_fmt(t['recall'], '.2f')} ({t['found']}/{t['instances']})",
              t["recall"] is not None and t["recall"] >= 0.9),
             ("detection precision", ">= 0.97", f"{_fmt(t['precision'], '.3f')} ({t['detections'] - t['false']}/{t['detections']})",
