@@ -22,7 +22,9 @@ measured:
   against true) is reported too: that is the photos' own pose noise;
 - detection: the accuracy suite's cluttered object scenes of these objects (``bench.accuracy.solid_frames``),
   detected with the sfm models and, on the same frames, with the box, cylinder and blob builders' models of
-  the same objects (``bench.accuracy.build_solid``); scored one to one at 1 cm and 3 degrees;
+  the same objects (``bench.accuracy.build_solid``); scored one to one at 1 cm and 3 degrees, each scene
+  once for each of ``RANSAC_SEEDS`` RANSAC seeds (a marginal instance is found with some seeds and not
+  others: with one seed, one instance in 18 moved recall by 0.06 between runs of unchanged models);
 - build time.
 
 Seeds below 1000 are for tuning, the rest held out (``bench.accuracy.HELD_OUT_FROM``).
@@ -38,6 +40,7 @@ import cv2
 import numpy as np
 
 from common.detect.camera import Camera
+from common.detect.config import DetectorConfig
 from common.detect.geometry import matrix_to_rvec, rotation_angle_deg, rvec_to_matrix
 from common.models.database import ModelDatabase
 from common.detect.pipeline import Detector
@@ -364,8 +367,12 @@ def tied(inst: Instance, tie: dict) -> Instance:
     return Instance(inst.model, matrix_to_rvec(R @ A), R @ b + inst.tvec, inst.visible, inst.area_px)
 
 
+RANSAC_SEEDS = 5  # each scene detected with RANSAC seeds 0-4
+
+
 def detect_world(seed: int, sets: list[PhotoSet], rows: list[dict], models: list, scenes: int) -> dict:
-    """The world's cluttered scenes, detected with the sfm models and with the builders' models."""
+    """The world's cluttered scenes, detected with the sfm models and with the builders' models, each
+    scene with every RANSAC seed below ``RANSAC_SEEDS`` (scored rows carry ``ransac_seed``)."""
     ok = [i for i, m in enumerate(models) if m is not None]
     shapes, names = [sets[i].shape for i in ok], [sets[i].name for i in ok]
     rng = np.random.default_rng([seed, 77])
@@ -382,9 +389,11 @@ def detect_world(seed: int, sets: list[PhotoSet], rows: list[dict], models: list
         for k, frame in enumerate(frames):
             if label == "sfm":
                 frame = type(frame)(frame.image, frame.camera, [tied(t, ties[t.model]) for t in frame.truth])
-            key = (frame.camera.width, frame.camera.height)
-            detectors.setdefault(key, Detector(db, frame.camera))
-            scored.append(score_frame(world, frame, detectors[key].detect(frame.image).objects, seed, k))
+            for ransac_seed in range(RANSAC_SEEDS):
+                key = (frame.camera.width, frame.camera.height, ransac_seed)
+                detectors.setdefault(key, Detector(db, frame.camera, DetectorConfig(seed=ransac_seed)))
+                row = score_frame(world, frame, detectors[key].detect(frame.image).objects, seed, k)
+                scored.append({**row, "ransac_seed": ransac_seed})
         out[label] = scored
     return out
 
@@ -405,7 +414,8 @@ def report(results: dict, elapsed_s: float) -> str:
     seeds = sorted(results)
     lines = ["# Models from photographs (`moped bench sfm`)", "",
              f"Seeds {', '.join(map(str, seeds))} ({'held out' if all(map(is_held_out, seeds)) else 'includes tuning seeds'}); "
-             f"{len(builds)} objects, {PHOTOS} photos each at {PHOTO_SIZE[0]}x{PHOTO_SIZE[1]}; {elapsed_s:.0f} s.", "",
+             f"{len(builds)} objects, {PHOTOS} photos each at {PHOTO_SIZE[0]}x{PHOTO_SIZE[1]}; each scene detected "
+             f"with {RANSAC_SEEDS} RANSAC seeds, every instance and detection counted once per seed; {elapsed_s:.0f} s.", "",
              "## Targets", "", "| measure | target | result | met |", "|---|---|---|---|"]
     scale = max((abs(r["scale_error"]) for r in done), default=None)
     surface_mm = max((r["surface_mm_p90"] for r in done), default=None)
