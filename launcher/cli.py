@@ -39,6 +39,15 @@ def add_detector_options(p: argparse.ArgumentParser, models_required: bool = Tru
                    help="override one configuration value, e.g. --set matching.k=30")
 
 
+def add_connect_options(p: argparse.ArgumentParser) -> None:
+    """How a command run beside a graph (``worker``, ``record``, ``replay``) reaches it."""
+    from stages.node import CONNECT_WAIT_S
+    p.add_argument("--connect", default="tcp/127.0.0.1:7450", help="the graph's router endpoint")
+    p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
+    p.add_argument("--connect-wait", type=float, default=CONNECT_WAIT_S, metavar="S",
+                   help=f"keep trying to reach the graph for S seconds, with back-off (default {CONNECT_WAIT_S:g})")
+
+
 def add_rectified_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rectified", action="store_true",
                    help="the images are the rectified stream (ROS's image_rect): the --camera file's projection "

@@ -597,7 +597,7 @@ def attach_all(args) -> int:
 
 
 def add_commands(sub) -> None:
-    from launcher.cli import add_detector_options
+    from launcher.cli import add_connect_options, add_detector_options
     p = sub.add_parser("launch", help="run the dataflow graph (no arguments: the embedded demo input)")
     p.add_argument("dataflow", nargs="?", help=f"dataflow file (default {DEFAULT_DATAFLOW.name})")
     p.add_argument("--source", help="images:DIR_OR_GLOB, video:FILE, camera:INDEX, mcap:FILE (a recording's "
@@ -630,7 +630,7 @@ def add_commands(sub) -> None:
     add_detector_options(p, models_required=False)
     p.set_defaults(func=cmd_launch)
     p = sub.add_parser("worker", help="attach one more process of a scalable stage to a running graph")
-    p.add_argument("--connect", default="tcp/127.0.0.1:7450", help="the graph's router endpoint")
+    add_connect_options(p)
     p.add_argument("--stage", choices=ATTACHABLE, help="extraction, matching, a worker of the coarse or fine pass, "
                    "or all: one extraction, one matching and one worker of both passes (default: a worker of "
                    "both passes)")
@@ -639,9 +639,6 @@ def add_commands(sub) -> None:
     p.add_argument("--cv-threads", type=int, default=1, help="OpenCV threads of the process (default 1)")
     p.add_argument("--prefix", default="moped/")
     p.add_argument("--id", help="worker id (default HOST-PID)")
-    p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
-    p.add_argument("--connect-wait", type=float, default=30.0, metavar="S",
-                   help="keep trying to reach the graph for S seconds, with back-off (default 30)")
     p.add_argument("--shared-memory", choices=SHARED_MEMORY_MODES, default=DEFAULT_SHARED_MEMORY,
                    help="zenoh shared memory with the graph's processes on this machine (default buffers; "
                         "another machine's are reached over the network whatever it is)")

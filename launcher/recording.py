@@ -21,7 +21,7 @@ from common.recording.mcap_file import (MSGPACK, REPLAYABLE, Recorded, Recorder,
                                         percentiles, trace_info)
 from common.wire.messages import GraphInfo, MessageError, decode, restamp
 from common.wire.topics import Topics
-from stages.node import CONNECT_WAIT_S, ConnectError, graph_info, open_client
+from stages.node import ConnectError, graph_info, open_client
 
 
 def log(text: str) -> None:
@@ -219,15 +219,8 @@ def cmd_trace_info(args) -> int:
     return 0
 
 
-def add_connect_options(p) -> None:
-    """How ``record`` and ``replay`` reach the running graph."""
-    p.add_argument("--connect", default="tcp/127.0.0.1:7450", help="the graph's router endpoint")
-    p.add_argument("--credentials", metavar="FILE", help="log in as this file's first user (the graph's file)")
-    p.add_argument("--connect-wait", type=float, default=CONNECT_WAIT_S, metavar="S",
-                   help=f"keep trying to reach the graph for S seconds, with back-off (default {CONNECT_WAIT_S:g})")
-
-
 def add_commands(sub) -> None:
+    from launcher.cli import add_connect_options, add_rectified_option
     p = sub.add_parser("record", help="record a running graph's messages to an mcap file")
     p.add_argument("out", metavar="OUT.mcap")
     add_connect_options(p)
@@ -238,7 +231,6 @@ def add_commands(sub) -> None:
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--camera", help="ROS camera_info YAML, for the Foxglove image annotations")
     cam.add_argument("--intrinsics", help="fx,fy,cx,cy (no distortion)")
-    from launcher.cli import add_rectified_option
     add_rectified_option(p)
     p.set_defaults(func=cmd_record)
 
