@@ -13,6 +13,7 @@ from common.wire.messages import Detections, EndOfStream, Frame, decode, encode
 from launcher.demo import ensure_demo
 from stages.node import graph_info, session_config
 from test_graph import ROOT, Launch, assert_same, in_process
+from test_reliability import put
 
 
 def credentials_file(path, text="robot:7f3a-graph-secret\noperator:op-secret\n"):
@@ -70,11 +71,11 @@ def test_only_configured_users_can_publish_frames_or_receive_results(tmp_path):
         launch.wait_ready()
         graph = graph_info(session)
         intruder.put("moped/input/frames", encode(Frame(len(images), "intruder.png", "png", images[0].read_bytes())))
-        for i, path in enumerate(images):
-            session.put("moped/input/frames", encode(Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
-                                                 graph.database_hash))
+        for i, path in enumerate(images):  # once the router's subscribers are known, blocking, never dropped
+            put(session, "moped/input/frames", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
+                graph.database_hash)
         assert all_in.wait(120), "".join(launch.stderr)
-        session.put("moped/control/end", encode(EndOfStream(len(images)), graph.run_id, graph.database_hash))
+        put(session, "moped/control/end", EndOfStream(len(images)), graph.run_id, graph.database_hash)
         printed = launch.results()
     finally:
         session.close()
