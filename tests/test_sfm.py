@@ -199,7 +199,7 @@ def test_sfm_and_direct_models_find_the_object_within_1cm_and_3deg(built, name):
         assert dt < 0.01 and dr < 3.0, ("direct", i, dt, dr)
 
 
-def test_photos_that_do_not_reconstruct_get_one_line_errors(tmp_path, capsys):
+def test_photos_that_do_not_reconstruct_get_one_line_errors(tmp_path, capfd):
     unrelated = tmp_path / "unrelated"
     unrelated.mkdir()
     for i in range(5):
@@ -214,10 +214,10 @@ def test_photos_that_do_not_reconstruct_get_one_line_errors(tmp_path, capsys):
         for i, (rvec, tvec) in enumerate(orbit_poses(30, 0.45, seed=j)[:6]):
             cv2.imwrite(str(two / f"{j}_{i}.png"), render_objects(CAMERA.K, background(i, 640, 480),
                                                                   [Placement(Box(faces, SIZE), rvec, tvec)], seed=i))
-    capsys.readouterr()
+    capfd.readouterr()
     with pytest.raises(SystemExit):
         main(["model", "build", "sfm", str(two), "--name", "x", "--out", str(tmp_path), "--scale-length", "0.16"])
-    err = capsys.readouterr().err.strip().splitlines()
+    err = capfd.readouterr().err.strip().splitlines()
     assert "disconnected models" in err[-1] and err[-1].startswith("moped: error:")
     assert not any(line.startswith(("I2", "E2", "W2")) for line in err)  # no COLMAP log lines
 
@@ -245,6 +245,21 @@ def test_cli_build_records_its_scale_and_draws_a_preview(built, tmp_path, capsys
     dims = sorted(float(v) for v in re.search(r"box ([\d.]+) x ([\d.]+) x ([\d.]+) m", line).groups())
     assert dims[-1] == 0.16 and np.allclose(dims, sorted(SIZE), rtol=0.03), line
     assert "from --scale-length 0.16 m, the box's longest edge" in line and "30 of 30 photos" in line
+
+
+def test_a_self_calibrating_build_writes_only_its_own_progress_to_stderr(built, tmp_path, capfd):
+    """Photos without EXIF are self-calibrated by COLMAP's bundle adjustment, which turns COLMAP's logging
+    back on as it starts: none of its log lines reach the terminal, only the build's own progress."""
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    for path in sorted((built["root"] / "box").iterdir()):
+        cv2.imwrite(str(plain / f"{path.stem}.png"), cv2.imread(str(path)))  # the pixels, without the EXIF
+    capfd.readouterr()
+    assert main(["model", "build", "sfm", str(plain), "--name", "plain_box", "--out", str(tmp_path / "models"),
+                 "--scale-length", "0.16"]) == 0
+    err = capfd.readouterr().err.splitlines()
+    assert any("self-calibrated focal" in line or "do not determine the focal length" in line for line in err)
+    assert err and [line for line in err if not line.startswith("moped: ")] == []
 
 
 def can_views(photo, elevation_deg=(25.0, 45.0)) -> list:

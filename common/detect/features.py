@@ -93,9 +93,10 @@ _STDERR_LOCK = threading.Lock()
 
 
 def quietly(call, *args):
-    """``call(*args)`` (cv2.imdecode, cv2.VideoCapture), with what the codecs write to stderr meanwhile
-    (libjpeg's "Corrupt JPEG data" warnings, libpng's errors, FFmpeg's, OpenCV's own log lines) captured
-    instead and returned as one line, so that a bad input is reported once, by its caller, naming it."""
+    """``call(*args)`` (cv2.imdecode, cv2.VideoCapture, COLMAP's bundle adjustment), with what native code
+    writes to stderr meanwhile (libjpeg's "Corrupt JPEG data" warnings, libpng's errors, FFmpeg's, OpenCV's and
+    COLMAP's own log lines) captured instead and returned as one line, so that a bad input is reported once,
+    by its caller, naming it."""
     with _STDERR_LOCK, tempfile.TemporaryFile() as captured:
         sys.stderr.flush()
         saved = os.dup(2)

@@ -44,7 +44,7 @@ import numpy as np
 
 from common.detect.camera import Camera
 from common.detect.config import ExtractionConfig
-from common.detect.features import Features, extract_features, read_image, to_gray
+from common.detect.features import Features, extract_features, quietly, read_image, to_gray
 from common.detect.geometry import rvec_to_matrix
 from common.models.database import Model
 
@@ -301,7 +301,9 @@ def self_calibrate(rec, progress: Callable[[str], None], start: tuple[float, flo
         ba.refine_focal_length = True
         ba.print_summary = False  # COLMAP's report goes to stderr whatever its log level
         ba.ceres.solver_options.num_threads = 1  # reproducible: threaded, one photo set's scale varied by 1.2%
-        pycolmap.bundle_adjustment(trial, ba)
+        level = pycolmap.logging.minloglevel
+        quietly(pycolmap.bundle_adjustment, trial, ba)  # it sets COLMAP's log level back to INFO, and logs
+        pycolmap.logging.minloglevel = level
         tries.append((trial.compute_mean_reprojection_error(), trial.cameras[camera_id].mean_focal_length(), trial))
     focals = [f for _, f, _ in tries]
     if abs(focals[0] - focals[1]) > agree * np.mean(focals):
