@@ -43,6 +43,7 @@ from common.detect.camera import Camera
 from common.detect.config import DetectorConfig
 from common.detect.geometry import matrix_to_rvec, rotation_angle_deg, rvec_to_matrix
 from common.models.database import ModelDatabase
+from common.models.sfm import footprint_heading
 from common.detect.pipeline import Detector
 from common.scenes.render import (Blob, Box, Cylinder, Plane, blob_field, blob_surface, box_window, orbit_poses,
                                   ray_blob, room_photo)
@@ -84,14 +85,14 @@ def true_frame(shape) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The frame ``build_sfm_model`` should give the object standing upright (README, "The model's frame"),
     applied to its exact shape: the rows x, y, z of its axes and its origin in the object's true frame, and
     its bounding box's size along them. For a box and a can that is their own frame; for a blob, y down, x
-    and z along the sides of the smallest rectangle around its footprint (``cv2.minAreaRect`` of dense
-    surface samples; one of its four headings), the origin at the centre of its bounding box in those axes."""
+    and z along its footprint's principal axes (``common.models.sfm.footprint_heading`` of dense surface
+    samples; one of its four headings), the origin at the centre of its bounding box in those axes."""
     if isinstance(shape, Box):
         return np.eye(3), np.zeros(3), np.asarray(shape.size, np.float64)
     if isinstance(shape, Cylinder):
         return np.eye(3), np.zeros(3), np.array([2 * shape.radius, shape.height, 2 * shape.radius])
     p = blob_surface(shape)
-    a = np.radians(cv2.minAreaRect(p[:, [0, 2]].astype(np.float32))[2])
+    a = footprint_heading(p[:, [0, 2]], 0.0)
     axes = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
     c = p @ axes.T
     lo, hi = c.min(0), c.max(0)

@@ -3,6 +3,7 @@ at the pixel it was cast through and returns the first hit of a surface that ray
 builder's model of it (``bench.accuracy.build_solid``: SIFT on renders, each keypoint at its exact 3D point)
 finds it in a new cluttered scene within the benchmark's 1 cm and 3 degrees; the sfm benchmark's frame of a
 blob follows the README's convention."""
+import cv2
 import numpy as np
 import pytest
 
@@ -13,6 +14,7 @@ from bench.sfm import frame_error_deg, surface_distance, true_frame
 from common.detect.geometry import rvec_to_matrix
 from common.detect.pipeline import Detector
 from common.models.database import ModelDatabase
+from common.models.sfm import footprint_heading
 from common.scenes.render import Placement, blob_field, blob_surface, look_at, ray_blob
 
 BLOB = random_blob(np.random.default_rng(2), 123)
@@ -73,18 +75,58 @@ def test_surface_distance_is_the_distance_near_the_surface():
     assert np.all(surface_distance(BLOB, p - 0.002 * normal) < 0)
 
 
-def test_true_frame_is_the_footprints_smallest_rectangle_and_the_boxs_centre():
+def footprint_axes(uv: np.ndarray, cell: float = 5e-4) -> tuple[float, float]:
+    """The principal axis (degrees) of the area the 2D points ``uv`` cover and its width across over its
+    length (the square root of its second moments' ratio), from its pixels: the points drawn into a grid of
+    ``cell`` metres, closed and filled."""
+    ij = np.rint((uv - uv.min(0)) / cell).astype(int) + 5
+    grid = np.zeros(ij.max(0)[::-1] + 6, np.uint8)
+    grid[ij[:, 1], ij[:, 0]] = 255
+    grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8))
+    contours, _ = cv2.findContours(grid, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    y, x = np.nonzero(cv2.drawContours(np.zeros_like(grid), contours, -1, 255, -1))
+    x, y = x - x.mean(), y - y.mean()
+    m = np.array([[np.mean(x * x), np.mean(x * y)], [np.mean(x * y), np.mean(y * y)]])
+    ev = np.linalg.eigvalsh(m)
+    return float(np.degrees(0.5 * np.arctan2(2 * m[0, 1], m[0, 0] - m[1, 1]))), float(np.sqrt(ev[0] / ev[1]))
+
+
+def test_true_frame_is_the_footprints_principal_axes_and_the_boxs_centre():
     axes, origin, size = true_frame(BLOB)
     c = (blob_surface(BLOB) - origin) @ axes.T
     assert np.allclose(axes[1], [0, 1, 0]) and np.allclose(axes @ axes.T, np.eye(3))
     assert np.allclose(c.min(0), -size / 2, atol=1e-9) and np.allclose(c.max(0), size / 2, atol=1e-9)
-    turned = [np.ptp(c[:, [0, 2]] @ np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]), axis=0).prod()
-              for a in np.radians(np.arange(1, 90))]
-    assert size[0] * size[2] <= min(turned) + 1e-9
+    off = footprint_axes(c[:, [0, 2]])[0] % 90  # the footprint's principal axes are x and z
+    assert min(off, 90 - off) < 0.5
     # a model frame off by a quarter turn about y is as good; one turned 2 degrees more is 2 degrees off
     quarter = rvec_to_matrix(np.array([0.0, np.pi / 2, 0.0]))
     assert frame_error_deg(BLOB, axes.T @ quarter) == pytest.approx(0.0, abs=1e-6)
     assert frame_error_deg(BLOB, axes.T @ quarter @ rvec_to_matrix(np.array([0.0, np.radians(2), 0.0]))) == pytest.approx(2.0)
+
+
+def test_a_lumps_heading_is_its_footprints_axes_from_its_upper_part_and_a_boxs_its_sides():
+    """What photos from above show of a lump (its upper 80%, a tenth of its surface, noisy) gives the
+    heading of its whole footprint within a degree when the footprint has one (at most 0.85 as wide as
+    long: a round one has none); a rectangular footprint keeps its sides even when it is nearly square."""
+    rng = np.random.default_rng(0)
+    elongated = 0
+    for seed in range(8):
+        p = blob_surface(random_blob(np.random.default_rng(seed), 1000 + seed))
+        whole = np.degrees(footprint_heading(p[:, [0, 2]], 0.0))
+        top = p[(p[:, 1] < p[:, 1].min() + 0.8 * np.ptp(p[:, 1])) & (rng.random(len(p)) < 0.1)]
+        seen = np.degrees(footprint_heading(top[:, [0, 2]] + rng.normal(0, 7e-4, (len(top), 2)), 0.01))
+        if footprint_axes(p[:, [0, 2]])[1] <= 0.85:
+            elongated += 1
+            assert min(abs(whole - seen) % 90, 90 - abs(whole - seen) % 90) < 1.0, seed
+    assert elongated >= 6
+    for w, d in ((0.1, 0.2), (0.1, 0.104), (0.06, 0.24)):  # points on a box's four sides, turned 17 degrees
+        t, side = rng.uniform(0, 1, 4000), rng.integers(0, 4, 4000)
+        x = np.where(side < 2, (t - 0.5) * w, np.where(side == 2, -w / 2, w / 2))
+        z = np.where(side < 2, np.where(side == 0, -d / 2, d / 2), (t - 0.5) * d)
+        a = np.radians(17.0)
+        uv = np.column_stack([x, z]) @ np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+        heading = np.degrees(footprint_heading(uv + rng.normal(0, 7e-4, uv.shape), 0.01))
+        assert min(abs(heading - 17.0) % 90, 90 - abs(heading - 17.0) % 90) < 0.5, (w, d, heading)
 
 
 def test_the_builders_blob_model_finds_it_in_new_cluttered_scenes():

@@ -497,12 +497,44 @@ def footprint_angle(uv: np.ndarray, quantile: float) -> float:
     return float(angles[int(np.argmin(areas))])
 
 
+def footprint_outline_star(uv: np.ndarray, quantile: float, sectors: int = 36) -> np.ndarray:
+    """The outline of the 2D points ``uv`` (N, 2), robust to stray points and to where the points are dense:
+    around their median, in each of ``sectors`` equal sectors, the point at the ``1 - quantile`` quantile of
+    the points' distances there (sectors without points are left out); (M, 2), in order around."""
+    d = uv - np.median(uv, axis=0)
+    angle, radius = np.arctan2(d[:, 1], d[:, 0]), np.hypot(d[:, 0], d[:, 1])
+    sector = np.minimum(((angle + np.pi) / (2 * np.pi) * sectors).astype(int), sectors - 1)
+    vertices = []
+    for k in range(sectors):
+        inside = np.nonzero(sector == k)[0]
+        if len(inside):
+            order = inside[np.argsort(radius[inside], kind="stable")]
+            vertices.append(uv[order[int((1 - quantile) * (len(order) - 1))]])
+    return np.array(vertices)
+
+
+def footprint_heading(uv: np.ndarray, quantile: float, rectangular: float = 0.9) -> float:
+    """The heading (radians) of the footprint of the 2D points ``uv`` (N, 2): the sides of its smallest
+    rectangle (``footprint_angle``) when its outline (``footprint_outline_star``) fills at least
+    ``rectangular`` of that rectangle, as a box standing on a face does (an ellipse fills pi / 4 of it); else
+    the principal axes of the outline's area (its second moments). The smallest rectangle around a rounded
+    lump turns with its bumps: on the benchmark's blobs it lay 16-27 degrees from those axes, while the axes
+    of the outline of the lump's upper 80% (what photos from above show) were those of the whole."""
+    outline = footprint_outline_star(uv, quantile).astype(np.float32)
+    hull = cv2.convexHull(outline)
+    _, (w, h), _ = cv2.minAreaRect(hull)
+    if len(outline) < 3 or cv2.contourArea(hull) >= rectangular * w * h:
+        return footprint_angle(uv, quantile)
+    m = cv2.moments(outline)
+    return float(0.5 * np.arctan2(2 * m["mu11"], m["mu20"] - m["mu02"]))
+
+
 def object_axes(xyz: np.ndarray, down: np.ndarray, view: np.ndarray, quantile: float) -> np.ndarray:
-    """Rows x, y, z of the object frame in world coordinates: y = ``down``; z along a side of the points'
-    smallest footprint rectangle, the one nearest to the first photo's viewing direction ``view``."""
+    """Rows x, y, z of the object frame in world coordinates: y = ``down``; z along one of the footprint's
+    headings (``footprint_heading``), the one nearest to the first photo's viewing direction ``view``."""
     y = down / np.linalg.norm(down)
     e1, e2 = plane_basis(y)
-    a = footprint_angle(np.column_stack([xyz @ e1, xyz @ e2]), quantile)
+    a = footprint_heading(np.column_stack([xyz @ e1, xyz @ e2]), quantile)
     side = np.cos(a) * e1 + np.sin(a) * e2
     candidates = [side, -side, np.cross(y, side), -np.cross(y, side)]
     z = max(candidates, key=lambda c: float(c @ view))
