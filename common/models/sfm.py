@@ -518,8 +518,8 @@ def footprint_heading(uv: np.ndarray, quantile: float, rectangular: float = 0.9)
     rectangle (``footprint_angle``) when its outline (``footprint_outline_star``) fills at least
     ``rectangular`` of that rectangle, as a box standing on a face does (an ellipse fills pi / 4 of it); else
     the principal axes of the outline's area (its second moments). The smallest rectangle around a rounded
-    lump turns with its bumps: on the benchmark's blobs it lay 16-27 degrees from those axes, while the axes
-    of the outline of the lump's upper 80% (what photos from above show) were those of the whole."""
+    lump turns with its bumps: on five of the benchmark's eight blobs it lay 15-27 degrees from those axes,
+    while the axes of the outline of the lump's upper 80% (what photos from above show) were the whole's."""
     outline = footprint_outline_star(uv, quantile).astype(np.float32)
     hull = cv2.convexHull(outline)
     _, (w, h), _ = cv2.minAreaRect(hull)
