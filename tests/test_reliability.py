@@ -201,16 +201,18 @@ def test_forged_ends_of_stream_are_ignored_and_every_frame_is_printed(tmp_path):
 
 # 4. Forged work hangs every worker.
 
-def test_forged_work_is_refused_or_given_up_at_its_deadline_and_every_frame_completes(tmp_path):
-    demo, images, launch = demo_run(tmp_path, 2)
-    endpoint = launch.wait_listening()
-    first = printed_results(launch, 1)
-    session, graph = client(endpoint)
+def test_forged_work_is_refused_or_given_up_at_its_deadline_and_every_frame_completes():
+    demo, launch, endpoint, session, graph = external_graph()
+    images = sorted(demo.images.iterdir())
     rng = np.random.default_rng(1)
     K = np.array([[700.0, 0, 320], [0, 700, 240], [0, 0, 1]])
     clusters = [Cluster(i, 0, np.arange(400), rng.uniform(0, 640, (400, 2)).astype(np.float32),
                         rng.uniform(-0.1, 0.1, (400, 3)).astype(np.float32)) for i in range(3000)]
+    gave_up = "moped[coarse.0]: frame 1000001: gave its coarse work up at the 0.5 s deadline"
     try:
+        for i, path in enumerate(images):  # real frames in flight while the forged work comes
+            put(session, "moped/input/frames", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
+                graph.database_hash)
         for worker in ("coarse.0", "coarse.1"):
             absurd = Work(10**6, "coarse", 0, worker, K, {"iterations": 10**9, "confidence": 1 - 1e-12}, 0,
                           clusters[:1])
@@ -218,14 +220,17 @@ def test_forged_work_is_refused_or_given_up_at_its_deadline_and_every_frame_comp
         # In bounds, but 3000 clusters of noise: far more than the 0.5 s deadline it brings.
         heavy = Work(10**6 + 1, "coarse", 0, "coarse.0", K, {"iterations": 10000}, 0, clusters, deadline_s=0.5)
         put(session, "moped/work/coarse/coarse.0", heavy, graph.run_id, graph.database_hash)
-        results = first + launch.results()
+        deadline = time.time() + 120  # the graph runs until its end of stream: the worker has time to say it
+        while not any(gave_up in line for line in launch.stderr):
+            assert time.time() < deadline and launch.proc.poll() is None, "".join(launch.stderr)
+            time.sleep(0.1)
+        put(session, "moped/control/end", EndOfStream(len(images)), graph.run_id, graph.database_hash)
+        results = launch.results()
     finally:
         session.close()
     assert_same(results, in_process(demo.models, demo.camera, images))
     refused = [line for line in launch.stderr if "refused work for frame 1000000" in line]
     assert len(refused) == 2 and all("ransac iterations=1000000000 is outside [1, 10000]" in line for line in refused)
-    assert any("moped[coarse.0]: frame 1000001: gave its coarse work up at the 0.5 s deadline" in line
-               for line in launch.stderr), "".join(launch.stderr)
 
 
 # 5, 11. Small (or huge) messages that exhaust memory.
