@@ -43,7 +43,7 @@ from common.detect.camera import Camera
 from common.detect.config import DetectorConfig
 from common.detect.geometry import matrix_to_rvec, rotation_angle_deg, rvec_to_matrix
 from common.models.database import ModelDatabase
-from common.models.sfm import footprint_heading
+from common.models.sfm import SfmError, build_sfm_model, footprint_heading
 from common.detect.pipeline import Detector
 from common.scenes.render import (Blob, Box, Cylinder, Plane, blob_field, blob_surface, box_window, orbit_poses,
                                   ray_blob, room_photo)
@@ -317,7 +317,6 @@ def fit_to_surface(shape, points: np.ndarray, A: np.ndarray, b0: np.ndarray, pai
 
 def build_world(seed: int, root: Path) -> tuple[list[PhotoSet], list[dict], list]:
     """Photograph and build every object of the world; the photo sets, their measurements, the models."""
-    from common.models.sfm import SfmError, build_sfm_model
     rng = np.random.default_rng([seed, 75])
     sets, rows, models = [], [], []
     for i, (kind, shape) in enumerate(world_objects(seed)):

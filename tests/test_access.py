@@ -13,7 +13,7 @@ from common.wire.messages import Detections, EndOfStream, Frame, decode, encode
 from launcher.demo import ensure_demo
 from stages.node import graph_info, session_config
 from test_graph import ROOT, Launch, assert_same, in_process
-from test_reliability import put
+from test_reliability import put, put_frames
 
 
 def credentials_file(path, text="robot:7f3a-graph-secret\noperator:op-secret\n"):
@@ -71,9 +71,7 @@ def test_only_configured_users_can_publish_frames_or_receive_results(tmp_path):
         launch.wait_ready()
         graph = graph_info(session)
         intruder.put("moped/input/frames", encode(Frame(len(images), "intruder.png", "png", images[0].read_bytes())))
-        for i, path in enumerate(images):  # once the router's subscribers are known, blocking, never dropped
-            put(session, "moped/input/frames", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
-                graph.database_hash)
+        put_frames(session, graph, images)  # once the router's subscribers are known, blocking, never dropped
         assert all_in.wait(120), "".join(launch.stderr)
         put(session, "moped/control/end", EndOfStream(len(images)), graph.run_id, graph.database_hash)
         printed = launch.results()

@@ -73,11 +73,16 @@ def external_graph():
     return demo, launch, endpoint, session, graph
 
 
-def send_frames(session, graph, images):
-    """The images as frames 0.. of an external-source graph, then its end of stream, stamped for ``graph``."""
+def put_frames(session, graph, images):
+    """The images as frames 0.. of an external-source graph, stamped for ``graph``."""
     for i, path in enumerate(images):
         put(session, "moped/input/frames", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
             graph.database_hash)
+
+
+def send_frames(session, graph, images):
+    """``put_frames``, then the graph's end of stream."""
+    put_frames(session, graph, images)
     put(session, "moped/control/end", EndOfStream(len(images)), graph.run_id, graph.database_hash)
 
 
@@ -210,9 +215,7 @@ def test_forged_work_is_refused_or_given_up_at_its_deadline_and_every_frame_comp
                         rng.uniform(-0.1, 0.1, (400, 3)).astype(np.float32)) for i in range(3000)]
     gave_up = "moped[coarse.0]: frame 1000001: gave its coarse work up at the 0.5 s deadline"
     try:
-        for i, path in enumerate(images):  # real frames in flight while the forged work comes
-            put(session, "moped/input/frames", Frame(i, str(path), "png", path.read_bytes()), graph.run_id,
-                graph.database_hash)
+        put_frames(session, graph, images)  # real frames in flight while the forged work comes
         for worker in ("coarse.0", "coarse.1"):
             absurd = Work(10**6, "coarse", 0, worker, K, {"iterations": 10**9, "confidence": 1 - 1e-12}, 0,
                           clusters[:1])
