@@ -43,9 +43,6 @@ def test_held_out_cards_at_least_80px_are_reported_with_precision_0_99(held_out)
     assert r["detections"] >= 10 and r["precision"] >= 0.99
 
 
-@pytest.mark.xfail(strict=True, reason="seed 1000 reports 12 boxes and cans, one of them a can 17% visible posed "
-                                       "32 mm and 52 degrees off (0.92); the 8 held-out seeds together 0.957 (README, "
-                                       "Accuracy)")
 def test_held_out_boxes_and_cans_are_reported_within_1cm_3deg_with_precision_0_98(held_out):
     r = held_out[SOLIDS]
     assert r["detections"] >= 8 and r["precision"] >= 0.98

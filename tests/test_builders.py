@@ -124,3 +124,37 @@ def test_build_show_and_export_from_the_command_line(objects, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["model", "export", "missing", "--models", str(models), "--out", str(out)])
     assert "no model named 'missing'" in capsys.readouterr().err
+
+
+
+def fine_render(draw, K: np.ndarray, size: tuple[int, int], placement, backdrop: float, s: int = 9):
+    """What a camera's pixels record and what one ray a pixel sees: ``draw`` at ``s`` (odd) rays a pixel
+    side over the backdrop, then each pixel's mean of its s x s rays (numpy block means, not the renderer's
+    filtering) and its centre ray alone."""
+    fine = K.astype(np.float64).copy()
+    fine[:2, :2] *= s
+    fine[:2, 2] = s * (K[:2, 2] + 0.5) - 0.5
+    colour, alpha = draw(fine, (s * size[0], s * size[1]), placement)
+    seen = colour * alpha[..., None] + backdrop * (1 - alpha[..., None])
+    return seen.reshape(size[1], s, size[0], s, 3).mean(axis=(1, 3)), seen[s // 2::s, s // 2::s]
+
+
+def test_artwork_finer_than_the_pixels_renders_as_each_pixels_area_mean_not_as_stripes():
+    """A label and box faces printed in one-texel stripes, seen about two to four times minified: each pixel
+    holds the mean over its area (as a camera's does) within a few grey levels, where one ray a pixel sees
+    stripes up to 255 levels off (aliasing, whose patterns move with the viewpoint)."""
+    from common.scenes.render import render_box, render_cylinder
+    stripes = np.zeros((300, 900, 3), np.uint8)
+    stripes[:, ::2] = 255
+    K, size = CAMERA.K, (CAMERA.width, CAMERA.height)
+    rvec, tvec = look_at(np.array([0.0, -0.25, -0.5]), np.zeros(3))
+    for shape, draw in ((Cylinder(stripes, 0.04, 0.1), render_cylinder),
+                        (Box({name: stripes for name in BOX_FACE_NAMES}, (0.1, 0.08, 0.06)), render_box)):
+        placement = Placement(shape, rvec, tvec)
+        area_mean, centre_ray = fine_render(draw, K, size, placement, 90.0)
+        rendered = render_objects(K, np.full((size[1], size[0], 3), 90, np.uint8), [placement], noise=0)
+        inside = cv2.erode((draw(K, size, placement)[1] > 0.99).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        assert inside.sum() > 2000, type(shape).__name__
+        off, aliased = np.abs(rendered[inside] - area_mean[inside]), np.abs(centre_ray[inside] - area_mean[inside])
+        assert np.median(off) < 4.0 and np.percentile(off, 95) < 16.0, type(shape).__name__
+        assert np.percentile(aliased, 95) > 60.0, type(shape).__name__

@@ -1,10 +1,13 @@
 """Rendering of textured 3D objects (boxes, cylinders, blobs) into camera images with known poses.
 
-Test inputs for the model builders and their documentation's walkthrough: a ``Box`` is drawn as one
-homography warp per visible face (back faces culled; a convex box's visible faces never overlap), a
+Test inputs for the model builders and their documentation's walkthrough: a ``Box`` is drawn face by face,
+each visible face's pixels mapped into its image by its homography (back faces culled; a convex box's
+visible faces never overlap), a
 ``Cylinder`` by inverse mapping, casting each pixel's ray onto the side and the caps, and a ``Blob`` (an
 irregular, non-convex lump) by inverse mapping too, each ray's first hit found by sampling and bisection.
-Objects are drawn far to near (painter's order) over a backdrop. Boxes and cylinders use the builders' model
+Textures are sampled as a camera's pixels see them, each pixel the mean over its footprint
+(``sample_texture``): one lookup a pixel would alias artwork printed finer than the pixels. Objects are
+drawn far to near (painter's order) over a backdrop. Boxes and cylinders use the builders' model
 frames (``common.models.builders``), so a model built from the same textures is in the frame the poses are
 given in.
 """
@@ -83,6 +86,65 @@ def face_homography(K: np.ndarray, R: np.ndarray, t: np.ndarray, centre: np.ndar
     return K @ P @ A
 
 
+def map_derivative(m: np.ndarray, valid: np.ndarray, axis: int, period: float | None) -> np.ndarray:
+    """The derivative of texture coordinate map ``m`` along image ``axis`` (texels a pixel): central where
+    both neighbours are ``valid``, one-sided where one is, 0 where neither; ``period``: the coordinate wraps."""
+    def step(a, b):
+        d = a - b
+        return d if period is None else (d + period / 2) % period - period / 2
+    fwd, bwd = np.zeros_like(m), np.zeros_like(m)
+    ok_f, ok_b = np.zeros_like(valid), np.zeros_like(valid)
+    here, ahead, behind = [slice(None)] * 2, [slice(None)] * 2, [slice(None)] * 2
+    here[axis], ahead[axis], behind[axis] = slice(0, -1), slice(1, None), slice(0, -1)
+    fwd[tuple(here)] = step(m[tuple(ahead)], m[tuple(behind)])
+    ok_f[tuple(here)] = valid[tuple(ahead)] & valid[tuple(behind)]
+    here[axis] = slice(1, None)
+    bwd[tuple(here)] = fwd[tuple(behind)]
+    ok_b[tuple(here)] = ok_f[tuple(behind)]
+    both = ok_f & ok_b
+    return np.where(both, (fwd + bwd) / 2, np.where(ok_f, fwd, np.where(ok_b, bwd, 0.0)))
+
+
+def sample_texture(texture: np.ndarray, map_u: np.ndarray, map_v: np.ndarray, valid: np.ndarray,
+                   wrap_u: bool = False, max_taps: int = 4) -> np.ndarray:
+    """``texture`` (H, W, 3) looked up at texel coordinates ``map_u``, ``map_v`` (OpenCV's: texel centres at
+    integers; one pair a pixel) as each pixel's mean over its footprint, not at its centre alone.
+
+    The footprint is the pixel's image in the texture, its sides the maps' derivatives along x and y
+    (``map_derivative``, over the ``valid`` pixels). Anisotropic mip-mapping (as GPUs filter textures):
+    ``max_taps`` lookups at most along the longer side, each from the level of a Gaussian pyramid
+    (``cv2.pyrDown``) whose texels are the longer side over the lookups, blended linearly between levels.
+    ``wrap_u``: u wraps around (a label, a blob's longitude). Returns (h, w, 3) float32."""
+    period = float(texture.shape[1]) if wrap_u else None
+    ux, uy = map_derivative(map_u, valid, 1, period), map_derivative(map_u, valid, 0, period)
+    vx, vy = map_derivative(map_v, valid, 1, None), map_derivative(map_v, valid, 0, None)
+    lx, ly = np.hypot(ux, vx), np.hypot(uy, vy)
+    x_longer = lx >= ly
+    major, minor = np.maximum(lx, ly), np.maximum(np.minimum(lx, ly), 1e-6)
+    taps = int(np.clip(np.ceil(np.max(np.where(valid, major / minor, 1.0), initial=1.0)), 1, max_taps))
+    level = np.log2(np.maximum(major / taps, 1.0))
+    du, dv = np.where(x_longer, ux, uy), np.where(x_longer, vx, vy)  # the longer side, in level-0 texels
+    pyramid = [texture]
+    while pyramid[-1].shape[0] > 2 and pyramid[-1].shape[1] > 2 and len(pyramid) <= np.max(level, initial=0.0):
+        pyramid.append(cv2.pyrDown(pyramid[-1]))
+    level = np.minimum(level, len(pyramid) - 1)
+    border = cv2.BORDER_WRAP if wrap_u else cv2.BORDER_REPLICATE
+    out = np.zeros(map_u.shape + (3,), np.float32)
+    for k, tex in enumerate(pyramid):
+        weight = np.clip(1.0 - np.abs(level - k), 0.0, 1.0).astype(np.float32)
+        if not weight.any():
+            continue
+        sx, sy = tex.shape[1] / texture.shape[1], tex.shape[0] / texture.shape[0]
+        taken = np.zeros_like(out)
+        for j in range(taps):
+            o = (j + 0.5) / taps - 0.5
+            mu = ((map_u + o * du + 0.5) * sx - 0.5).astype(np.float32)
+            mv = ((map_v + o * dv + 0.5) * sy - 0.5).astype(np.float32)
+            taken += cv2.remap(tex, mu, mv, cv2.INTER_LINEAR, borderMode=border).astype(np.float32)
+        out += weight[..., None] * taken / taps
+    return out
+
+
 def render_box(K: np.ndarray, size: tuple[int, int], placement: Placement) -> tuple[np.ndarray, np.ndarray]:
     """The box's colour layer and coverage (0..1) in an image of ``size`` (width, height)."""
     R, t = rvec_to_matrix(placement.rvec), np.asarray(placement.tvec, np.float64)
@@ -96,9 +158,16 @@ def render_box(K: np.ndarray, size: tuple[int, int], placement: Placement) -> tu
         if texture is None:
             texture = np.full((8, 8, 3), 128, np.uint8)
         H = face_homography(K, R, t, centre, right, down, extent, texture.shape)
-        warped = cv2.warpPerspective(texture, H, size, flags=cv2.INTER_LINEAR).astype(np.float32)
         mask = cv2.warpPerspective(np.ones(texture.shape[:2], np.float32), H, size, flags=cv2.INTER_LINEAR)
-        colour += warped * mask[..., None]
+        rows, cols = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
+        if len(rows) == 0:
+            continue
+        y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        v, u = np.mgrid[y0:y1, x0:x1].astype(np.float64)
+        back = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(H).T  # pixel -> texel (homogeneous)
+        map_u, map_v = back[..., 0] / back[..., 2], back[..., 1] / back[..., 2]
+        inside = mask[y0:y1, x0:x1] > 0
+        colour[y0:y1, x0:x1] += sample_texture(texture, map_u, map_v, inside) * mask[y0:y1, x0:x1, None]
         alpha += mask
     return colour / np.maximum(alpha, 1e-6)[..., None], np.clip(alpha, 0, 1)
 
@@ -138,10 +207,10 @@ def render_cylinder(K: np.ndarray, size: tuple[int, int], placement: Placement) 
     points, code = ray_cylinder(-R.T @ t, rays @ R, can.radius, can.height)
     hl, wl = can.label.shape[:2]
     angle = np.arctan2(points[:, 0], -points[:, 2])
-    map_u = ((angle + np.pi) / (2 * np.pi) * wl - 0.5).reshape(u.shape).astype(np.float32)
-    map_v = ((points[:, 1] / can.height + 0.5) * hl - 0.5).reshape(u.shape).astype(np.float32)
-    side = cv2.remap(can.label, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).astype(np.float32)
+    map_u = ((angle + np.pi) / (2 * np.pi) * wl - 0.5).reshape(u.shape)
+    map_v = ((points[:, 1] / can.height + 0.5) * hl - 0.5).reshape(u.shape)
     code = code.reshape(u.shape)
+    side = sample_texture(can.label, map_u, map_v, code == 1, wrap_u=True)
     colour = np.zeros((size[1], size[0], 3), np.float32)
     alpha = np.zeros((size[1], size[0]), np.float32)
     colour[y0:y1, x0:x1] = np.where((code == 2)[..., None], np.array(can.cap, np.float32), side)
@@ -249,8 +318,7 @@ def render_blob(K: np.ndarray, size: tuple[int, int], placement: Placement) -> t
     unit = points / np.maximum(np.linalg.norm(points, axis=1), 1e-12)[:, None]
     map_u = ((np.arctan2(unit[:, 0], -unit[:, 2]) + np.pi) / (2 * np.pi) * wb - 0.5).reshape(u.shape)
     map_v = np.clip(np.arccos(np.clip(-unit[:, 1], -1, 1)) / np.pi * hb - 0.5, 0, hb - 1).reshape(u.shape)
-    colour[y0:y1, x0:x1] = cv2.remap(blob.texture, map_u.astype(np.float32), map_v.astype(np.float32),
-                                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    colour[y0:y1, x0:x1] = sample_texture(blob.texture, map_u, map_v, hit.reshape(u.shape), wrap_u=True)
     alpha[y0:y1, x0:x1] = hit.reshape(u.shape)
     return colour, alpha
 
