@@ -21,8 +21,8 @@ from common.detect.pipeline import Detector
 from common.scenes.render import Box, Cylinder, Placement, orbit_poses, render_objects, table_texture, tabletop_photo
 from common.detect.features import Features
 from common.models.sfm import (SfmError, background_planes, bounding_box, build_sfm_model, exif_focal_px,
-                               image_gradient, masked, outline_height, parse_scale_points_spec, photos_down,
-                               picked_distance, round_footprint, upright_sides_down)
+                               image_gradient, masked, misregistered, outline_height, parse_scale_points_spec,
+                               photos_down, picked_distance, round_footprint, upright_sides_down)
 from common.scenes.synthetic import background, card_texture
 from launcher.cli import main
 from test_builders import pose_errors, scene_poses
@@ -450,3 +450,16 @@ def test_a_pixel_off_the_object_or_a_photo_not_reconstructed_is_refused_naming_i
         picked_distance(rec, photos, "photo_05.jpg", (300, 200), (400, 200), box)
     with pytest.raises(SfmError, match=r"pixel \(640,100\) in photo_00\.jpg is outside the photo"):
         picked_distance(rec, photos, "photo_00.jpg", corner, (640, 100), box)
+
+
+def test_only_photos_whose_points_reproject_over_twice_the_photos_median_are_misregistered():
+    """Medians like those of a plain-floor can's photos as built (tuning seed 1, can 3: most 0.3-0.6 px, and
+    0.8-1.5 px for the four registered 8-20 degrees off their place): those four stand out, and none does
+    in a set without them."""
+    errors = {f"photo_{i:02d}.jpg": e for i, e in enumerate(
+        [0.36, 0.41, 0.38, 0.35, 1.14, 0.44, 1.02, 0.55, 0.54, 0.39, 0.60, 0.37, 0.33, 0.36, 0.34, 0.40])}
+    errors["photo_16.jpg"], errors["photo_17.jpg"] = 0.85, 1.49
+    assert misregistered(errors, 2.0) == ["photo_04.jpg", "photo_06.jpg", "photo_16.jpg", "photo_17.jpg"]
+    good = {name: e for name, e in errors.items() if e < 0.7}
+    assert misregistered(good, 2.0) == []
+    assert misregistered(errors, 0.0) == []

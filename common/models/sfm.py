@@ -2,7 +2,8 @@
 
 OpenCV SIFT (the detector's own features; with ``masks``, only those on the object) goes into a COLMAP
 database; COLMAP matches every pair of photos, verifies them geometrically and reconstructs incrementally
-with bundle adjustment. All photos share one camera, held fixed while mapping (an object a few hundred
+with bundle adjustment; a photo whose points reproject far worse than the others' was registered in the
+wrong place, and is left out (``drop_misregistered``). All photos share one camera, held fixed while mapping (an object a few hundred
 pixels wide barely constrains the focal length, and refining it while mapping lost photos, measured):
 a calibrated camera (the detector's own camera_info) as it is; else the focal length the photos' EXIF tags
 give (``exif_focal_px``); else a guess that a final bundle adjustment refines (self-calibration,
@@ -65,7 +66,9 @@ class SfmOptions:
     ``silhouette_reach``: how far (times the points' height) above and below its points the object's top
     and bottom are looked for in the photos (``outline_height``; 0: the points' box as it is).
     ``min_pair_inliers`` and ``min_pose_inliers`` are COLMAP's thresholds for starting a model and adding
-    a photo, lowered for photos with a few hundred features each. The bounding box spans each axis from its
+    a photo, lowered for photos with a few hundred features each. A photo whose points' median reprojection
+    error exceeds ``misregistered_factor`` times the photos' median is left out (``drop_misregistered``; 0:
+    none is). The bounding box spans each axis from its
     ``quantile`` to its ``1 - quantile`` point (stray points beyond it, e.g. at the silhouette, are dropped).
     """
     min_views: int = 3
@@ -75,6 +78,7 @@ class SfmOptions:
     object_gap: float = 0.06
     min_pair_inliers: int = 40
     min_pose_inliers: int = 15
+    misregistered_factor: float = 2.0
     descriptors_per_point: int = 4
     quantile: float = 0.01
     silhouette_reach: float = 0.25
@@ -279,7 +283,55 @@ def reconstruct(db_path: Path, photo_dir: Path, out_dir: Path, refine_focal: boo
         with pycolmap.Database.open(db_path) as db:
             left = sorted(im.name for im in db.read_all_images() if im.name not in names)
         raise SfmError(f"only {len(names)} of {n} photos reconstruct; left out: {', '.join(left)}")
+    best = drop_misregistered(best, options.misregistered_factor, max(3, n // 2), progress)
     return self_calibrate(best, progress) if refine_focal else best
+
+
+def photo_errors(rec) -> dict[str, float]:
+    """Each registered photo's median reprojection error (px) over the points it sees."""
+    errors = {}
+    for image in rec.images.values():
+        seen = [p for p in image.points2D if p.has_point3D()] if image.has_pose else []
+        if seen:
+            uv = np.array([image.project_point(rec.points3D[p.point3D_id].xyz) for p in seen])
+            errors[image.name] = float(np.median(np.linalg.norm(uv - np.array([p.xy for p in seen]), axis=1)))
+    return errors
+
+
+def misregistered(errors: dict[str, float], factor: float) -> list[str]:
+    """The photos whose median reprojection error (``photo_errors``) is over ``factor`` times the photos'
+    median of them, sorted."""
+    typical = float(np.median(list(errors.values())))
+    return sorted(name for name, e in errors.items() if factor > 0 and e > factor * typical)
+
+
+def drop_misregistered(rec, factor: float, keep_at_least: int, progress: Callable[[str], None]):
+    """The reconstruction without the photos registered in the wrong place (``misregistered``), bundle-
+    adjusted again with the camera as it is. A small object seen nearly affinely, with nothing behind it to
+    pose the photos by, fixes each photo's rotation weakly: on a 6 cm can against a plain floor three photos
+    registered 15-20 degrees and 18-28 cm from their place on the orbit, their points reprojecting 1.0-1.5 px
+    off (median) where the other photos' did 0.3-0.8 px, and bent the whole model (the others 1-8 degrees
+    off, the scale 1.1%). Without them the rest came to within 3.3 degrees. Nothing is dropped when fewer
+    than ``keep_at_least`` photos would be left."""
+    import pycolmap
+    errors = photo_errors(rec)
+    bad = misregistered(errors, factor)
+    if not bad or len(errors) - len(bad) < keep_at_least:
+        return rec
+    typical = float(np.median(list(errors.values())))
+    progress(f"mapping: left out {', '.join(bad)}: their points reproject "
+             f"{', '.join(f'{errors[b]:.2f}' for b in bad)} px off (median), the photos' median is {typical:.2f} px")
+    ids = {image.name: image.image_id for image in rec.images.values()}
+    for name in bad:
+        rec.deregister_frame(rec.images[ids[name]].frame_id)
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = ba.refine_extra_params = ba.refine_principal_point = False  # the camera as mapped
+    ba.print_summary = False
+    ba.ceres.solver_options.num_threads = 1  # reproducible (``self_calibrate``)
+    level = pycolmap.logging.minloglevel
+    quietly(pycolmap.bundle_adjustment, rec, ba)  # it sets COLMAP's log level back to INFO, and logs
+    pycolmap.logging.minloglevel = level
+    return rec
 
 
 def self_calibrate(rec, progress: Callable[[str], None], start: tuple[float, float] = (0.85, 1.15),
