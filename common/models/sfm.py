@@ -3,8 +3,9 @@
 OpenCV SIFT (the detector's own features; with ``masks``, only those on the object) goes into a COLMAP
 database; COLMAP matches every pair of photos, verifies them geometrically and reconstructs incrementally
 with bundle adjustment; a photo whose points reproject far worse than the others' was registered in the
-wrong place, and is left out (``drop_misregistered``). All photos share one camera, held fixed while mapping (an object a few hundred
-pixels wide barely constrains the focal length, and refining it while mapping lost photos, measured):
+wrong place, and is left out (``drop_misregistered``). All photos share one camera, held fixed while
+mapping (an object a few hundred pixels wide barely constrains the focal length, and refining it while
+mapping lost photos, measured):
 a calibrated camera (the detector's own camera_info) as it is; else the focal length the photos' EXIF tags
 give (``exif_focal_px``); else a guess that a final bundle adjustment refines (self-calibration,
 ``self_calibrate``: weak for small objects on plain backgrounds, see the README).
@@ -301,8 +302,10 @@ def photo_errors(rec) -> dict[str, float]:
 def misregistered(errors: dict[str, float], factor: float) -> list[str]:
     """The photos whose median reprojection error (``photo_errors``) is over ``factor`` times the photos'
     median of them, sorted."""
+    if not errors or factor <= 0:
+        return []
     typical = float(np.median(list(errors.values())))
-    return sorted(name for name, e in errors.items() if factor > 0 and e > factor * typical)
+    return sorted(name for name, e in errors.items() if e > factor * typical)
 
 
 def drop_misregistered(rec, factor: float, keep_at_least: int, progress: Callable[[str], None]):
@@ -311,9 +314,9 @@ def drop_misregistered(rec, factor: float, keep_at_least: int, progress: Callabl
     pose the photos by, fixes each photo's rotation weakly: on a 6 cm can against a plain floor three photos
     registered 15-20 degrees and 18-28 cm from their place on the orbit, their points reprojecting 1.0-1.5 px
     off (median) where the other photos' did 0.3-0.8 px, and bent the whole model (the others 1-8 degrees
-    off, the scale 1.1%). Without them the rest came to within 3.3 degrees. Nothing is dropped when fewer
+    off, the scale 1.1%). Without them (and a fourth, 7.8 degrees off) the rest came to within 3.3 degrees.
+    Nothing is dropped when fewer
     than ``keep_at_least`` photos would be left."""
-    import pycolmap
     errors = photo_errors(rec)
     bad = misregistered(errors, factor)
     if not bad or len(errors) - len(bad) < keep_at_least:
@@ -324,14 +327,22 @@ def drop_misregistered(rec, factor: float, keep_at_least: int, progress: Callabl
     ids = {image.name: image.image_id for image in rec.images.values()}
     for name in bad:
         rec.deregister_frame(rec.images[ids[name]].frame_id)
+    bundle_adjust(rec, refine_focal=False)
+    return rec
+
+
+def bundle_adjust(rec, refine_focal: bool) -> None:
+    """COLMAP's global bundle adjustment of ``rec`` in place, the camera's focal length refined or held, on
+    one thread (reproducible: threaded, one photo set's scale varied by 1.2% between runs) and silent."""
+    import pycolmap
     ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_focal_length = ba.refine_extra_params = ba.refine_principal_point = False  # the camera as mapped
-    ba.print_summary = False
-    ba.ceres.solver_options.num_threads = 1  # reproducible (``self_calibrate``)
+    ba.refine_focal_length = refine_focal
+    ba.refine_extra_params = ba.refine_principal_point = False
+    ba.print_summary = False  # COLMAP's report goes to stderr whatever its log level
+    ba.ceres.solver_options.num_threads = 1
     level = pycolmap.logging.minloglevel
     quietly(pycolmap.bundle_adjustment, rec, ba)  # it sets COLMAP's log level back to INFO, and logs
     pycolmap.logging.minloglevel = level
-    return rec
 
 
 def self_calibrate(rec, progress: Callable[[str], None], start: tuple[float, float] = (0.85, 1.15),
@@ -349,13 +360,7 @@ def self_calibrate(rec, progress: Callable[[str], None], start: tuple[float, flo
         camera = trial.cameras[camera_id]
         camera.params = [p * factor if i in camera.focal_length_idxs() else p for i, p in enumerate(camera.params)]
         trial.cameras[camera_id] = camera
-        ba = pycolmap.BundleAdjustmentOptions()
-        ba.refine_focal_length = True
-        ba.print_summary = False  # COLMAP's report goes to stderr whatever its log level
-        ba.ceres.solver_options.num_threads = 1  # reproducible: threaded, one photo set's scale varied by 1.2%
-        level = pycolmap.logging.minloglevel
-        quietly(pycolmap.bundle_adjustment, trial, ba)  # it sets COLMAP's log level back to INFO, and logs
-        pycolmap.logging.minloglevel = level
+        bundle_adjust(trial, refine_focal=True)
         tries.append((trial.compute_mean_reprojection_error(), trial.cameras[camera_id].mean_focal_length(), trial))
     focals = [f for _, f, _ in tries]
     if abs(focals[0] - focals[1]) > agree * np.mean(focals):
