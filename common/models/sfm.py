@@ -315,8 +315,7 @@ def drop_misregistered(rec, factor: float, keep_at_least: int, progress: Callabl
     registered 15-20 degrees and 18-28 cm from their place on the orbit, their points reprojecting 1.0-1.5 px
     off (median) where the other photos' did 0.3-0.8 px, and bent the whole model (the others 1-8 degrees
     off, the scale 1.1%). Without them (and a fourth, 7.8 degrees off) the rest came to within 3.3 degrees.
-    Nothing is dropped when fewer
-    than ``keep_at_least`` photos would be left."""
+    Nothing is dropped when fewer than ``keep_at_least`` photos would be left."""
     errors = photo_errors(rec)
     bad = misregistered(errors, factor)
     if not bad or len(errors) - len(bad) < keep_at_least:
@@ -324,9 +323,8 @@ def drop_misregistered(rec, factor: float, keep_at_least: int, progress: Callabl
     typical = float(np.median(list(errors.values())))
     progress(f"mapping: left out {', '.join(bad)}: their points reproject "
              f"{', '.join(f'{errors[b]:.2f}' for b in bad)} px off (median), the photos' median is {typical:.2f} px")
-    ids = {image.name: image.image_id for image in rec.images.values()}
-    for name in bad:
-        rec.deregister_frame(rec.images[ids[name]].frame_id)
+    for frame_id in [image.frame_id for image in rec.images.values() if image.name in bad]:
+        rec.deregister_frame(frame_id)
     bundle_adjust(rec, refine_focal=False)
     return rec
 

@@ -87,22 +87,19 @@ def face_homography(K: np.ndarray, R: np.ndarray, t: np.ndarray, centre: np.ndar
 
 
 def map_derivative(m: np.ndarray, valid: np.ndarray, axis: int, period: float | None) -> np.ndarray:
-    """The derivative of texture coordinate map ``m`` along image ``axis`` (texels a pixel): central where
-    both neighbours are ``valid``, one-sided where one is, 0 where neither; ``period``: the coordinate wraps."""
-    def step(a, b):
-        d = a - b
-        return d if period is None else (d + period / 2) % period - period / 2
-    fwd, bwd = np.zeros_like(m), np.zeros_like(m)
-    ok_f, ok_b = np.zeros_like(valid), np.zeros_like(valid)
-    here, ahead, behind = [slice(None)] * 2, [slice(None)] * 2, [slice(None)] * 2
-    here[axis], ahead[axis], behind[axis] = slice(0, -1), slice(1, None), slice(0, -1)
-    fwd[tuple(here)] = step(m[tuple(ahead)], m[tuple(behind)])
-    ok_f[tuple(here)] = valid[tuple(ahead)] & valid[tuple(behind)]
-    here[axis] = slice(1, None)
-    bwd[tuple(here)] = fwd[tuple(behind)]
-    ok_b[tuple(here)] = ok_f[tuple(behind)]
-    both = ok_f & ok_b
-    return np.where(both, (fwd + bwd) / 2, np.where(ok_f, fwd, np.where(ok_b, bwd, 0.0)))
+    """The derivative of texture coordinate map ``m`` along image ``axis`` (texels a pixel): the mean of the
+    differences to the previous and the next pixel, of those two that are ``valid`` with it (0 where
+    neither is); ``period``: the coordinate wraps."""
+    m, valid = np.moveaxis(m, axis, 0), np.moveaxis(valid, axis, 0)
+    step = m[1:] - m[:-1]
+    if period is not None:
+        step = (step + period / 2) % period - period / 2
+    both = valid[1:] & valid[:-1]
+    step = np.where(both, step, 0.0)
+    none, no = np.zeros_like(m[:1]), np.zeros_like(valid[:1])
+    total = np.concatenate([step, none]) + np.concatenate([none, step])  # to the next and from the previous
+    count = np.concatenate([both, no]).astype(np.float64) + np.concatenate([no, both])
+    return np.moveaxis(total / np.maximum(count, 1.0), 0, axis)
 
 
 def sample_texture(texture: np.ndarray, map_u: np.ndarray, map_v: np.ndarray, valid: np.ndarray,
