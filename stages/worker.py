@@ -38,6 +38,8 @@ def check_work(work: Work) -> RansacConfig:
                 or not (np.all(np.isfinite(c.xy)) and np.all(np.isfinite(c.xyz))):
             raise ValueError(f"cluster {c.id}: idx {c.idx.shape}, xy {c.xy.shape}, xyz {c.xyz.shape} are not "
                              f"n, (n, 2), (n, 3) finite")
+        if c.prior.shape not in ((0, 6), (1, 6)) or not np.all(np.isfinite(c.prior)):
+            raise ValueError(f"cluster {c.id}: prior pose {c.prior.shape} is not (0, 6) or a finite (1, 6)")
     return config
 
 

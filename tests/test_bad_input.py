@@ -333,3 +333,15 @@ def test_native_model_with_bad_points_is_named_and_the_others_still_load(tmp_pat
         read_model(tmp_path / "bad.moped.npz")
     db, errors = load_database(tmp_path)
     assert len(db.models) == 3 and len(errors) == 1 and "bad.moped.npz" in errors[0] and "\n" not in errors[0]
+
+
+def test_work_whose_cluster_prior_is_not_a_pose_is_refused_in_one_line_naming_the_cluster():
+    from stages.worker import check_work
+    K = np.array([[700.0, 0, 320], [0, 700, 240], [0, 0, 1]])
+    points = np.zeros((5, 2), np.float32), np.zeros((5, 3), np.float32)
+    good = Cluster(3, 0, np.arange(5), *points, np.zeros((1, 6)))
+    assert check_work(Work(1, "fine", 1, "fine.0", K, {}, 0, [good])).iterations > 0
+    for prior in (np.zeros((1, 5)), np.full((1, 6), np.nan), np.zeros((2, 6))):
+        bad = Cluster(3, 0, np.arange(5), *points, prior)
+        with pytest.raises(ValueError, match=r"^cluster 3: prior pose \(\d, \d\) is not \(0, 6\) or a finite \(1, 6\)$"):
+            check_work(Work(1, "fine", 1, "fine.0", K, {}, 0, [bad]))

@@ -463,3 +463,32 @@ def test_only_photos_whose_points_reproject_over_twice_the_photos_median_are_mis
     good = {name: e for name, e in errors.items() if e < 0.7}
     assert misregistered(good, 2.0) == []
     assert misregistered(errors, 0.0) == []
+
+
+def test_a_lumps_visual_hull_on_a_plain_floor_spans_its_whole_box_where_its_seen_points_miss_the_bottom(tmp_path):
+    """A lump standing on a featureless floor, photographed from 20-45 degrees above: the points photos
+    see (its upper 70%) leave its box's bottom 25 mm short; its visual hull from GrabCut silhouettes spans
+    the true box within two cells (1.6 mm here; measured 0.4-1.2 mm) on every side."""
+    from bench.accuracy import random_blob
+    from common.models.sfm import visual_hull
+    from common.scenes.render import Plane, blob_surface, room_photo
+    blob = random_blob(np.random.default_rng(3), 500)
+    surface = blob_surface(blob)
+    true_lo, true_hi = surface.min(0), surface.max(0)
+    floor = Plane(np.full((64, 64, 3), 140, np.uint8), (0.0, float(true_hi[1]), 0.0), (1.0, 0, 0), (0, 0, -1.0), (4.0, 4.0))
+    projections = []
+    for i, (rvec, tvec) in enumerate(orbit_poses(16, 0.5, (20.0, 45.0), seed=4)):
+        cv2.imwrite(str(tmp_path / f"p{i:02d}.png"), room_photo(CAMERA.K, (640, 480), rvec, tvec, [floor],
+                                                                [(blob, np.zeros(3), np.zeros(3))], seed=i))
+        R, t = rvec_to_matrix(rvec), np.asarray(tvec, np.float64)
+
+        def project(points, R=R, t=t):
+            cam = points @ R.T + t
+            return cam[:, :2] / cam[:, 2:] * [CAMERA.fx, CAMERA.fy] + [CAMERA.cx, CAMERA.cy]
+        projections.append((f"p{i:02d}.png", project))
+    seen = surface[surface[:, 1] < true_lo[1] + 0.7 * (true_hi[1] - true_lo[1])]
+    lo, hi = seen.min(0), seen.max(0)
+    cells, step = visual_hull(projections, tmp_path, seen, np.eye(3), lo, hi)
+    assert true_hi[1] - hi[1] > 0.01
+    assert np.all(np.abs(cells.min(0) - step / 2 - true_lo) < 2 * step), (cells.min(0), true_lo, step)
+    assert np.all(np.abs(cells.max(0) + step / 2 - true_hi) < 2 * step), (cells.max(0), true_hi, step)

@@ -321,3 +321,29 @@ def test_the_search_index_is_cached_by_content_and_a_cached_or_rebuilt_one_match
     rebuilt = fresh_matches()
     assert all(np.array_equal(a, b) for a, b in zip(built, rebuilt))
     assert cached[0].stat().st_size > 1000
+
+
+def test_the_fine_pass_keeps_its_clusters_coarse_pose_where_ransacs_pose_has_more_inliers_but_a_higher_cost():
+    """A merged cluster of 40 points exact under the true pose and 50 that a pose 10 cm off explains only to
+    1.2 px each (within the 2.24 px bound): RANSAC keeps the pose with the most inliers, the wrong one (MSAC
+    cost 268-269 against 250), while the true pose, started from as the cluster's coarse pose (refined, so
+    within a pixel), costs less and is kept, on three draws of the points."""
+    from common.detect.clustering import Cluster
+    from common.detect.config import RansacConfig
+    from common.detect.geometry import project_points
+    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    true_r, true_t = np.array([0.3, -0.2, 0.1]), np.array([0.0, 0.0, 0.6])
+    wrong_r, wrong_t = np.array([0.1, 0.25, -0.1]), np.array([0.05, 0.02, 0.68])
+    config = RansacConfig(iterations=100, lm_iterations=500, max_objects=1, min_inliers=8, max_error_sq=5.0)
+    for draw in range(3):
+        rng = np.random.default_rng(draw)
+        xyz = rng.uniform(-0.06, 0.06, (90, 3))
+        xy = np.empty((90, 2))
+        xy[:40] = project_points(K, true_r, true_t, xyz[:40])[0]
+        angle = rng.uniform(0, 2 * np.pi, 50)
+        xy[40:] = project_points(K, wrong_r, wrong_t, xyz[40:])[0] + 1.2 * np.column_stack([np.cos(angle), np.sin(angle)])
+        plain = Cluster(0, 0, np.arange(90), xy.astype(np.float32), xyz.astype(np.float32))
+        seeded = Cluster(0, 0, np.arange(90), plain.xy, plain.xyz, np.r_[true_r + 0.001, true_t + 0.0005][None])
+        (without,), (kept,) = pose.estimate_poses([plain], K, config, 0, 1), pose.estimate_poses([seeded], K, config, 0, 1)
+        assert np.linalg.norm(without.tvec - wrong_t) < 0.005 and len(without.support) == 50
+        assert np.linalg.norm(kept.tvec - true_t) < 1e-5 and sorted(kept.support.tolist()) == list(range(40))

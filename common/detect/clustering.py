@@ -5,7 +5,7 @@ searched for objects on its own (and on its own worker) in the coarse pass.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -16,12 +16,14 @@ from common.detect.matching import Matches
 @dataclass
 class Cluster:
     """A group of matches of one model: ``idx`` into the frame's Matches, with their image points ``xy``
-    and object points ``xyz``. ``id`` is stable for a given input (it seeds the cluster's RANSAC)."""
+    and object points ``xyz``. ``id`` is stable for a given input (it seeds the cluster's RANSAC).
+    ``prior`` (1, 6: rvec, tvec) is the pose a merged cluster was gathered by (step 5), (0, 6) for none."""
     id: int
     model: int
     idx: np.ndarray
     xy: np.ndarray
     xyz: np.ndarray
+    prior: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
 
     @property
     def size(self) -> int:

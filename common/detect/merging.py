@@ -57,9 +57,11 @@ def assign_matches(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray
 
 def merge_clusters(matches: Matches, hypotheses: list[Hypothesis], K: np.ndarray,
                    config: MergeConfig) -> list[Cluster]:
-    """Step 5: new clusters, one per surviving coarse hypothesis, holding every match consistent with it."""
+    """Step 5: new clusters, one per surviving coarse hypothesis, holding every match consistent with it
+    and that hypothesis' pose (``Cluster.prior``)."""
     merged = assign_matches(matches, hypotheses, K, config)
-    return [Cluster(i, h.model, h.support, matches.xy[h.support], matches.xyz[h.support])
+    return [Cluster(i, h.model, h.support, matches.xy[h.support], matches.xyz[h.support],
+                    np.concatenate([h.rvec, h.tvec]).astype(np.float64).reshape(1, 6))
             for i, h in enumerate(merged)]
 
 

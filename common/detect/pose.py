@@ -185,6 +185,26 @@ def is_mirror_ambiguous(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np
     return angle > config.max_ambiguity_deg and evidence < config.min_evidence
 
 
+def prior_refine(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates: np.ndarray, prior: np.ndarray,
+                 config: RansacConfig):
+    """``consensus_refine`` started from the pose ``prior`` (rvec, tvec) and its consensus among
+    ``candidates``; None when fewer than 4 of them are consistent with it."""
+    rvec, tvec = prior[:3].astype(np.float64), prior[3:].astype(np.float64)
+    err = reprojection_errors_sq(K, rvec, tvec, xyz[candidates], xy[candidates])
+    inliers = candidates[err < config.max_error_sq]
+    if len(inliers) < 4:
+        return None
+    return consensus_refine(xyz, xy, K, candidates, inliers, rvec, tvec, config)
+
+
+def better_of(a, b, xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, max_error_sq: float):
+    """Of two refined poses (rvec, tvec, consensus; either may be None), the one of lower ``msac_cost`` on
+    the points ``xyz`` -> ``xy`` (``a`` on a tie)."""
+    if a is None or b is None:
+        return a if b is None else b
+    return b if msac_cost(xyz, xy, K, b[0], b[1], max_error_sq) < msac_cost(xyz, xy, K, a[0], a[1], max_error_sq) else a
+
+
 class DeadlineExceeded(RuntimeError):
     """The work went past its deadline (``stop_at``) and was given up."""
 
@@ -193,6 +213,11 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
                            pass_index: int = 0, stop_at: float = float("inf")) -> list[Hypothesis]:
     """Object instances in one cluster: up to ``max_objects`` poses, each with at least ``min_inliers``
     correspondences under ``max_error_sq``; deterministic for a given (cluster, seed).
+
+    A merged cluster's first object also starts from the pose the cluster was gathered by (``prior_refine``),
+    and the better of that and RANSAC's pose is kept (``better_of``): RANSAC keeps the sample with the most
+    inliers, and on a can's merged cluster that was a pose 31 mm off along the line of sight with 46,
+    where the coarse pose, refined, had 45 and the lower cost, 2 mm from the truth.
 
     DeadlineExceeded when ``time.monotonic()`` passes ``stop_at`` between two objects' searches (a worker's
     deadline: by then its scheduler has given the cluster to another worker)."""
@@ -222,6 +247,9 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
         except cv2.error:  # a degenerate consensus (e.g. repeated points): keep RANSAC's pose
             pass
         refined = consensus_refine(xyz, xy, K, remaining, inl, rvec, tvec, config)
+        if attempt == 0 and len(cluster.prior):
+            refined = better_of(refined, prior_refine(xyz, xy, K, remaining, cluster.prior[0], config),
+                                xyz[remaining], xy[remaining], K, config.max_error_sq)
         if refined is None:
             break
         refined = other_plane_pose(xyz, xy, K, remaining, refined, config)

@@ -28,6 +28,9 @@ side), drops the background and puts the points in the object's frame, metric:
   around the circle its side points lie on, ``round_footprint``), its top (and, without
   a floor, its bottom) moved out to where the footprint's outline lies on an edge in the photos
   (``outline_height``: texture stops short of the rims, a plain top has no features), the bottom on the floor.
+  An object with neither a floor found under it nor upright sides (a lump on a featureless floor, whose
+  bottom and widest parts photos from above never see) takes its axes and box from its visual hull instead
+  (``visual_hull``: the grid cells inside its GrabCut silhouette in every photo).
 - scale: ``scale_length`` is the true length of the longest bounding-box edge, or ArUco markers of known
   side printed beside the object (triangulated from every photo that sees them), or two pixels picked on
   the object in one photo and their true distance (``scale_points``: each put on its pixel's ray, inside the
@@ -66,6 +69,8 @@ class SfmOptions:
     distance) joins the object's points into one group; the objects around it stand farther apart.
     ``silhouette_reach``: how far (times the points' height) above and below its points the object's top
     and bottom are looked for in the photos (``outline_height``; 0: the points' box as it is).
+    ``visual_hull``: an object with neither a floor found under it nor upright sides (a lump on a
+    featureless floor) takes its box from its silhouettes (``visual_hull``) instead.
     ``min_pair_inliers`` and ``min_pose_inliers`` are COLMAP's thresholds for starting a model and adding
     a photo, lowered for photos with a few hundred features each. A photo whose points' median reprojection
     error exceeds ``misregistered_factor`` times the photos' median is left out (``drop_misregistered``; 0:
@@ -83,6 +88,7 @@ class SfmOptions:
     descriptors_per_point: int = 4
     quantile: float = 0.01
     silhouette_reach: float = 0.25
+    visual_hull: bool = True
     seed: int = 0
     extraction: ExtractionConfig = field(default_factory=ExtractionConfig)
 
@@ -789,9 +795,10 @@ def outline_height(views: list[tuple[tuple, Callable]], xyz: np.ndarray, axes: n
     return height, used
 
 
-def photo_views(rec, photo_dir: Path) -> list[tuple[tuple, Callable]]:
-    """Each reconstructed photo's ``image_gradient`` and its projection of world points to OpenCV pixels."""
-    views = []
+def photo_projections(rec) -> list[tuple[str, Callable[[np.ndarray], np.ndarray]]]:
+    """Each reconstructed photo's name and its projection of world points (N, 3) to OpenCV pixels (N, 2;
+    NaN behind the camera)."""
+    out = []
     for image in rec.images.values():
         if not image.has_pose:
             continue
@@ -802,8 +809,74 @@ def photo_views(rec, photo_dir: Path) -> list[tuple[tuple, Callable]]:
             uv = np.asarray(camera.img_from_cam(np.where(cam[:, 2:] > 1e-9, cam, [0.0, 0.0, 1.0])), np.float64) - 0.5
             uv[cam[:, 2] <= 1e-9] = np.nan
             return uv
-        views.append((image_gradient(to_gray(read_image(str(photo_dir / image.name)))), project))
-    return views
+        out.append((image.name, project))
+    return out
+
+
+def photo_views(rec, photo_dir: Path) -> list[tuple[tuple, Callable]]:
+    """Each reconstructed photo's ``image_gradient`` and its projection of world points to OpenCV pixels."""
+    return [(image_gradient(to_gray(read_image(str(photo_dir / name)))), project)
+            for name, project in photo_projections(rec)]
+
+
+def silhouette(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """The object's pixels in ``image`` (a crop around it), from its points' pixels ``uv`` (N, 2) there:
+    GrabCut (C. Rother, V. Kolmogorov, A. Blake, "GrabCut", SIGGRAPH 2004) started from the points' convex
+    hull as probably the object, that hull shrunk by 4 px as surely the object, the crop's border as surely
+    not. On a featureless floor and wall the object's outline is a clear colour edge."""
+    mask = np.full(image.shape[:2], cv2.GC_PR_BGD, np.uint8)
+    hull = cv2.convexHull(uv.astype(np.float32)).astype(np.int32)
+    cv2.fillConvexPoly(mask, hull, cv2.GC_PR_FGD)
+    sure = np.zeros_like(mask)
+    cv2.fillConvexPoly(sure, hull, 1)
+    mask[cv2.erode(sure, np.ones((9, 9), np.uint8)) > 0] = cv2.GC_FGD
+    mask[:2], mask[-2:], mask[:, :2], mask[:, -2:] = cv2.GC_BGD, cv2.GC_BGD, cv2.GC_BGD, cv2.GC_BGD
+    colour = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    cv2.grabCut(colour, mask, None, np.zeros((1, 65)), np.zeros((1, 65)), 4, cv2.GC_INIT_WITH_MASK)
+    return (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
+
+
+def visual_hull(projections: list, photo_dir: Path, xyz: np.ndarray, axes: np.ndarray, lo: np.ndarray,
+                hi: np.ndarray, cells: int = 100) -> tuple[np.ndarray, float]:
+    """The visual hull of the object (A. Laurentini, "The visual hull concept for silhouette-based image
+    understanding", PAMI 1994): centres (M, 3, world) of the cells of a grid, ``cells`` across the largest
+    side of the points' box ``lo``-``hi`` (object ``axes``), that lie inside the object's ``silhouette`` in
+    every photo that sees them. The grid reaches half that side beyond the box each way: a lump's widest
+    parts and its bottom, hidden from photos taken from above, lie outside its points' box, and the
+    silhouettes still bound them. Carved coarse (4 times the cell) first, then fine around what is left.
+    Returns the cells' centres and the cell's side (world units)."""
+    size = float(np.max(hi - lo))
+    outer_lo, outer_hi = lo - size / 2, hi + size / 2
+    corners = np.array([[(outer_lo, outer_hi)[(k >> i) & 1][i] for i in range(3)] for k in range(8)]) @ axes
+    masks = []
+    for name, project in projections:
+        uv = project(corners)
+        if not np.all(np.isfinite(uv)):
+            continue
+        image = read_image(str(photo_dir / name))
+        x0, y0 = np.maximum(np.floor(uv.min(0)).astype(int), 0)
+        x1, y1 = np.minimum(np.ceil(uv.max(0)).astype(int) + 1, [image.shape[1], image.shape[0]])
+        points = project(xyz) - [x0, y0]
+        points = points[np.all((points >= 0) & (points < [x1 - x0, y1 - y0]), axis=1)]
+        if len(points) >= 3:
+            masks.append((project, (x0, y0), silhouette(image[y0:y1, x0:x1], points)))
+
+    def carve(box_lo: np.ndarray, box_hi: np.ndarray, step: float) -> np.ndarray:
+        ticks = [np.arange(a, b + step / 2, step) for a, b in zip(box_lo, box_hi)]
+        at = np.stack(np.meshgrid(*ticks, indexing="ij"), -1).reshape(-1, 3) @ axes
+        for project, origin, mask in masks:
+            px = np.rint(project(at) - origin)
+            seen = np.all(np.isfinite(px) & (px >= 0) & (px < mask.shape[::-1]), axis=1)
+            keep = ~seen  # beyond the photo: no evidence either way
+            keep[seen] = mask[px[seen, 1].astype(int), px[seen, 0].astype(int)]
+            at = at[keep]
+        return at
+
+    step = size / cells
+    coarse = carve(outer_lo, outer_hi, 4 * step) @ axes.T
+    if len(coarse) == 0:
+        return coarse, step
+    return carve(coarse.min(0) - 4 * step, coarse.max(0) + 4 * step, step), step
 
 
 def parse_marker_spec(spec: str) -> tuple[int, float]:
@@ -1127,9 +1200,24 @@ def build_sfm_model(photo_dir: str | Path, name: str, scale_length: float | None
     if upright is not None:
         progress(f"up: {upright}, {np.degrees(np.arccos(min(1.0, float(down @ photo_down)))):.2f} deg from "
                  "the photos' upright")
+    hull = None
+    if plane is None and upright is None and options.visual_hull:
+        hull, step = visual_hull(photo_projections(rec), photo_dir, xyz, axes, lo, hi)
+        c, ch = xyz @ axes.T, hull @ axes.T
+        held = float(np.mean(np.all((c > ch.min(0) - step - tolerance) & (c < ch.max(0) + step + tolerance), axis=1))) \
+            if len(hull) else 0.0
+        if held < 0.98:
+            progress(f"silhouettes: the visual hull leaves out {1 - held:.0%} of the points; their box is kept")
+            hull = None
+        else:
+            axes = object_axes(hull, down, first[0][2], options.quantile)
+            ch = hull @ axes.T
+            lo, hi = ch.min(0) - step / 2, ch.max(0) + step / 2
+            progress(f"silhouettes: no floor and no upright sides, the box is the visual hull's "
+                     f"({len(hull)} cells)")
     inside = np.all((xyz @ axes.T > lo - tolerance) & (xyz @ axes.T < hi + tolerance), axis=1)
     xyz, desc = xyz[inside], [d for d, k in zip(desc, inside) if k]
-    if options.silhouette_reach > 0:
+    if options.silhouette_reach > 0 and hull is None:
         views, reach = photo_views(rec, photo_dir), options.silhouette_reach * (hi[1] - lo[1])
         top, voted = outline_height(views, xyz, axes, np.linspace(lo[1], lo[1] - reach, 121))
         bottom = hi[1] if plane is not None else outline_height(  # offsets: the points' noise is within the tolerance
