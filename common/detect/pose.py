@@ -197,6 +197,15 @@ def prior_refine(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates: np.
     return consensus_refine(xyz, xy, K, candidates, inliers, rvec, tvec, config)
 
 
+def near_pose(refined: tuple, prior: np.ndarray, max_deg: float = 2.0, max_relative: float = 0.01) -> bool:
+    """Whether a refined pose (rvec, tvec, consensus) lies within ``max_deg`` and ``max_relative`` of its
+    distance of the pose ``prior`` (rvec, tvec): LM from either ends in the same minimum, so the prior
+    need not be refined again (on the real frames that is most clusters: 12 ms a frame otherwise)."""
+    rvec, tvec = refined[0], refined[1]
+    return (rotation_angle_deg(rvec_to_matrix(rvec), rvec_to_matrix(prior[:3])) < max_deg
+            and float(np.linalg.norm(tvec - prior[3:])) < max_relative * float(np.linalg.norm(prior[3:])))
+
+
 def better_of(a, b, xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, max_error_sq: float):
     """Of two refined poses (rvec, tvec, consensus; either may be None), the one of lower ``msac_cost`` on
     the points ``xyz`` -> ``xy`` (``a`` on a tie)."""
@@ -247,7 +256,7 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
         except cv2.error:  # a degenerate consensus (e.g. repeated points): keep RANSAC's pose
             pass
         refined = consensus_refine(xyz, xy, K, remaining, inl, rvec, tvec, config)
-        if attempt == 0 and len(cluster.prior):
+        if attempt == 0 and len(cluster.prior) and not (refined is not None and near_pose(refined, cluster.prior[0])):
             refined = better_of(refined, prior_refine(xyz, xy, K, remaining, cluster.prior[0], config),
                                 xyz[remaining], xy[remaining], K, config.max_error_sq)
         if refined is None:
