@@ -465,10 +465,11 @@ def test_only_photos_whose_points_reproject_over_twice_the_photos_median_are_mis
     assert misregistered(errors, 0.0) == []
 
 
-def test_a_lumps_visual_hull_on_a_plain_floor_spans_its_whole_box_where_its_seen_points_miss_the_bottom(tmp_path):
+def test_a_lumps_visual_hull_on_a_plain_floor_spans_its_whole_box_where_its_points_miss_the_bottom_and_repeats(tmp_path):
     """A lump standing on a featureless floor, photographed from 20-45 degrees above: the points photos
     see (its upper 70%) leave its box's bottom 25 mm short; its visual hull from GrabCut silhouettes spans
-    the true box within two cells (1.6 mm here; measured 0.4-1.2 mm) on every side."""
+    the true box within two cells (1.6 mm here; measured 0.4-1.2 mm) on every side, and the same cells
+    again however OpenCV's global RNG, which GrabCut draws from, stands."""
     from bench.accuracy import random_blob
     from common.models.sfm import visual_hull
     from common.scenes.render import Plane, blob_surface, room_photo
@@ -489,6 +490,9 @@ def test_a_lumps_visual_hull_on_a_plain_floor_spans_its_whole_box_where_its_seen
     seen = surface[surface[:, 1] < true_lo[1] + 0.7 * (true_hi[1] - true_lo[1])]
     lo, hi = seen.min(0), seen.max(0)
     cells, step = visual_hull(projections, tmp_path, seen, np.eye(3), lo, hi)
+    cv2.kmeans(np.random.default_rng(0).random((50, 3), dtype=np.float32), 3, None,  # OpenCV's global RNG moved on
+               (cv2.TERM_CRITERIA_MAX_ITER, 5, 0), 2, cv2.KMEANS_RANDOM_CENTERS)
+    assert np.array_equal(visual_hull(projections, tmp_path, seen, np.eye(3), lo, hi)[0], cells)
     assert true_hi[1] - hi[1] > 0.01
     assert np.all(np.abs(cells.min(0) - step / 2 - true_lo) < 2 * step), (cells.min(0), true_lo, step)
     assert np.all(np.abs(cells.max(0) + step / 2 - true_hi) < 2 * step), (cells.max(0), true_hi, step)

@@ -832,6 +832,7 @@ def silhouette(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     mask[cv2.erode(sure, np.ones((9, 9), np.uint8)) > 0] = cv2.GC_FGD
     mask[:2], mask[-2:], mask[:, :2], mask[:, -2:] = cv2.GC_BGD, cv2.GC_BGD, cv2.GC_BGD, cv2.GC_BGD
     colour = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    cv2.setRNGSeed(0)  # GrabCut's colour models start from k-means on OpenCV's global RNG: the same each time
     cv2.grabCut(colour, mask, None, np.zeros((1, 65)), np.zeros((1, 65)), 4, cv2.GC_INIT_WITH_MASK)
     return (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
 
