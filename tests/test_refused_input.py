@@ -58,8 +58,9 @@ def launch(*args: str) -> tuple[int, list[str], list[str], int]:
 
 
 def graph_lines(stderr: list[str]) -> list[str]:
-    """The stderr lines but the launcher's banner."""
-    return [line for line in stderr if "graph listening on " not in line]
+    """The stderr lines but the launcher's banner and the source's notice that its frames wait for a stage
+    still starting (a loaded machine: seen once with two benchmarks running beside the tests)."""
+    return [line for line in stderr if "graph listening on " not in line and not line.rstrip().endswith(": frames wait")]
 
 
 def refused(result, *words: str) -> str:
