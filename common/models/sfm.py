@@ -50,7 +50,7 @@ import numpy as np
 from common.detect.camera import Camera
 from common.detect.config import ExtractionConfig
 from common.detect.features import Features, extract_features, quietly, read_image, to_gray
-from common.detect.geometry import rvec_to_matrix
+from common.detect.geometry import box_corners, rvec_to_matrix
 from common.models.database import Model
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
@@ -848,7 +848,7 @@ def visual_hull(projections: list, photo_dir: Path, xyz: np.ndarray, axes: np.nd
     Returns the cells' centres and the cell's side (world units)."""
     size = float(np.max(hi - lo))
     outer_lo, outer_hi = lo - size / 2, hi + size / 2
-    corners = np.array([[(outer_lo, outer_hi)[(k >> i) & 1][i] for i in range(3)] for k in range(8)]) @ axes
+    corners = box_corners(np.stack([outer_lo, outer_hi])) @ axes
     masks = []
     for name, project in projections:
         uv = project(corners)
