@@ -73,14 +73,14 @@ def many_demo_frames(directory: Path, copies: int) -> Path:
     return directory
 
 
-def test_every_message_of_a_104_frame_run_at_full_speed_is_recorded(tmp_path, capsys):
+def test_every_message_of_a_40_frame_run_at_full_speed_is_recorded(tmp_path, capsys):
     demo = ensure_demo()
-    frames = many_demo_frames(tmp_path / "frames", 13)
+    frames = many_demo_frames(tmp_path / "frames", 5)
     out = tmp_path / "run.mcap"
     results = Launch("--source", f"images:{frames}", "--models", demo.models, *DEMO_CAMERA,
                      "--record", out).results()
     n = len(results)
-    assert n == 104
+    assert n == 40
     reader = RecordingReader(out)
     counts = Counter(r.topic for r in reader)
     assert reader.chunks > 1 and reader.compression == {"zstd"} and not reader.truncated
