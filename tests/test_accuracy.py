@@ -141,6 +141,29 @@ def test_a_distant_planes_mirror_pose_is_told_apart_only_when_perspective_shows_
     assert evidence < DetectorConfig().fine.min_evidence and 50 < angle < 70
 
 
+def test_a_keypoint_described_at_two_orientations_counts_once_in_mirror_evidence_and_pose_uncertainty():
+    """SIFT gives a keypoint one descriptor per orientation peak, at one position: matched twice, it is still
+    one measurement. A card's 12 points, 8 of them matched twice (4 to the same point, 4 to a point a few px away):
+    the mirror evidence and the pose's uncertainty are those of the 12 points matched once."""
+    K = np.array([[1100.0, 0, 640], [0, 1100.0, 360], [0, 0, 1]])
+    rng = np.random.default_rng(1)
+    xyz = np.column_stack([rng.uniform(-0.05, 0.05, (12, 2)), np.zeros(12)])
+    rvec, tvec = np.array([np.radians(35), 0.1, 0.0]), np.array([0.02, 0.0, 1.2])
+    uv, _ = project_points(K, rvec, tvec, xyz)
+    uv += rng.normal(0, 0.3, uv.shape)
+    r, t = refine_pose(xyz, uv, K, rvec, tvec, 100)
+    twice = rng.permutation(12)[:8]
+    other = xyz[twice].copy()
+    other[4:] += [0.004, -0.003, 0.0]  # half the second matches are to a point a few px away
+    order = rng.permutation(20)
+    xyz2, uv2 = np.vstack([xyz, other])[order], np.vstack([uv, uv[twice]])[order]
+    config = RansacConfig(max_error_sq=5.0)
+    assert len(uv2) == 20 and len(np.unique(uv2, axis=0)) == 12
+    once = plane_ambiguity(xyz, uv, K, r, t, config)
+    assert plane_ambiguity(xyz2, uv2, K, r, t, config) == pytest.approx(once, rel=1e-6)
+    assert pose_uncertainty(xyz2, uv2, K, r, t) == pytest.approx(pose_uncertainty(xyz, uv, K, r, t), rel=1e-6)
+
+
 def _can_patch(rng, count: int, radius: float = 0.035, height: float = 0.04, arc_deg: float = 70.0):
     """``count`` points on the front of a can's side facing the camera (-z), spread over ``arc_deg``."""
     a = np.radians(rng.uniform(-arc_deg / 2, arc_deg / 2, count))

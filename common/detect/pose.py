@@ -86,6 +86,18 @@ def distinct_points(xy: np.ndarray) -> int:
     return len(np.unique(point_keys(xy)))
 
 
+def one_per_position(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray,
+                     tvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``xyz``, ``xy`` with one correspondence per distinct image position (``geometry.point_keys``): of
+    those sharing a keypoint's position, the one nearest its reprojection under ``rvec``, ``tvec``. A
+    keypoint SIFT describes at two orientations is one measurement of where that point is; counted twice,
+    it would halve a statistic's variance for nothing."""
+    order = np.argsort(reprojection_errors_sq(K, rvec, tvec, xyz, xy), kind="stable")
+    _, first = np.unique(point_keys(xy[order]), return_index=True)
+    keep = np.sort(order[first])
+    return xyz[keep], xy[keep]
+
+
 def is_planar(xyz: np.ndarray, tolerance: float = 0.01) -> bool:
     """Whether points (N, 3) lie on one plane: their thinnest spread under ``tolerance`` of their widest."""
     if len(xyz) < 4:
@@ -128,7 +140,8 @@ def pose_uncertainty(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.nd
     counts the consensus points near the error bound in full, as their pull on the pose does; R. Hartley,
     A. Zisserman, "Multiple View Geometry", 2nd ed., sections 5.1-5.2). Few points on a small patch leave
     the depth along the line of sight, or a rotation, free within the noise: the pose then fits its points
-    and is still centimetres off."""
+    and is still centimetres off. Each keypoint position counts once (``one_per_position``)."""
+    xyz, xy = one_per_position(xyz, xy, K, rvec, tvec)
     proj, J = cv2.projectPoints(xyz.astype(np.float64), np.asarray(rvec, np.float64).reshape(3, 1),
                                 np.asarray(tvec, np.float64).reshape(3, 1), K, None)
     J = J[:, :6]
@@ -147,7 +160,9 @@ def plane_ambiguity(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.nda
     solutions, refined by LM on the points, ends farthest from the pose; ``angle`` (degrees) is the
     rotation between the two, ``evidence`` the mirror's cost (``msac_cost``) less the pose's over the noise
     variance: twice the log-likelihood ratio of the two under Gaussian noise. (inf, 0) when the points
-    are not planar or LM from both solutions comes back to the pose (the mirror is no minimum)."""
+    are not planar or LM from both solutions comes back to the pose (the mirror is no minimum). Each
+    keypoint position counts once (``one_per_position``)."""
+    xyz, xy = one_per_position(xyz, xy, K, rvec, tvec)
     if not is_planar(xyz) or len(xyz) < 7:
         return float("inf"), 0.0
     try:
