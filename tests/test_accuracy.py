@@ -252,3 +252,56 @@ def test_verification_drops_a_pose_its_points_leave_free_and_keeps_a_determined_
     assert found["near"][0] < config.guided_above and found["near"][1] == [1, 1]
     assert np.array_equal(found["near"][2], np.zeros(3))
     assert found["far"][0] > config.max_position_sigma and found["far"][1] == [0, 1]
+
+
+def test_facing_camera_is_true_exactly_for_the_box_faces_whose_outer_side_holds_the_camera():
+    """Under 50 random poses, a point on each of a box's six faces faces the camera exactly when the camera
+    centre (-R^T t, in the box frame) lies on the outer side of that face's plane; a point with no normal
+    (0) always does."""
+    from common.detect.geometry import box_faces, facing_camera, rvec_to_matrix
+    rng = np.random.default_rng(2)
+    faces = box_faces((0.1, 0.2, 0.06))
+    centres = np.array([c for c, _, _, _ in faces.values()])
+    normals = centres / np.linalg.norm(centres, axis=1, keepdims=True)
+    for _ in range(50):
+        rvec, tvec = rng.normal(0, 1.5, 3), np.array([*rng.uniform(-0.2, 0.2, 2), rng.uniform(0.3, 1.0)])
+        camera = -rvec_to_matrix(rvec).T @ tvec
+        expected = np.einsum("ij,ij->i", camera - centres, normals) > 0
+        assert np.array_equal(facing_camera(rvec, tvec, centres, normals), expected)
+        assert facing_camera(rvec, tvec, centres, np.zeros_like(normals)).all()
+
+
+def test_a_match_on_a_box_face_turned_away_from_the_camera_leaves_the_verified_pose_and_pulls_it_no_more():
+    """40 points of a box's front face seen 0.6 m away (0.3 px noise), one match to a point on its back
+    face, where no camera sees it, 1.5 px from where the true pose projects it, and one wrong match 30 px
+    off: the pose fitted to the 41 inliers is verified without the back point and refitted on the front
+    points alone, nearer the truth; a model without normals keeps it."""
+    from common.detect.geometry import box_faces
+    rng = np.random.default_rng(4)
+    K = np.array([[1100.0, 0, 640], [0, 1100.0, 360], [0, 0, 1]])
+    size = (0.12, 0.16, 0.08)
+    centre, right, down, (w, h) = box_faces(size)["FRONT"]
+    front = centre + np.outer(rng.uniform(-w / 2, w / 2, 41), right) + np.outer(rng.uniform(-h / 2, h / 2, 41), down)
+    back = box_faces(size)["BACK"][0] + [0.03, 0.02, 0.0]
+    xyz = np.vstack([front[:40], back, front[40]]).astype(np.float32)
+    normals = np.tile([0.0, 0.0, -1.0], (42, 1))
+    normals[40] = [0.0, 0.0, 1.0]
+    rvec, tvec = np.array([0.25, -0.3, 0.05]), np.array([0.03, -0.02, 0.6])
+    uv, _ = project_points(K, rvec, tvec, xyz)
+    uv[:40] += rng.normal(0, 0.3, (40, 2))
+    uv[40] += [1.5, 0.0]
+    uv[41] += [30.0, -10.0]
+    desc = rng.integers(0, 60, (42, 128)).astype(np.uint8)
+    features = Features(uv.astype(np.float32), desc)
+    fitted = refine_pose(xyz[:41].astype(float), uv[:41], K, rvec, tvec, 100)
+    kept = {}
+    for known in (True, False):
+        db = ModelDatabase([Model("box", xyz, desc, normals=normals if known else None)])
+        _, out = verify_poses(features, db, _matches_of(db, features, np.arange(42)),
+                              [Hypothesis(0, *fitted, np.arange(42))], K, DetectorConfig().fine,
+                              VerificationConfig(), MatchingConfig().same_point_m)
+        assert len(out) == 1
+        kept[known] = out[0]
+    assert sorted(kept[True].support.tolist()) == [*range(40), 41]
+    assert sorted(kept[False].support.tolist()) == list(range(42))
+    assert np.linalg.norm(kept[True].tvec - tvec) < 0.5 * np.linalg.norm(fitted[1] - tvec)

@@ -98,6 +98,40 @@ def test_planar_builder_frame_and_size():
     assert len(model.points) > 100
 
 
+def test_builders_normals_point_out_of_their_surfaces_and_survive_the_native_file(tmp_path):
+    """Planar: every normal -z (the face looks at a camera on -z); box: each point's normal is the axis of
+    the face it lies on, pointing out; cylinder: radial, out of the side. A native file gives them back
+    exactly; a model without normals writes none and reads back without."""
+    from common.models.builders import build_box_model, build_cylinder_model
+    card = build_planar_model(card_texture(3, 400, 300), 0.2, "card3")
+    assert np.array_equal(card.normals, np.tile([0, 0, -1], (len(card.points), 1)))
+    size = (0.12, 0.16, 0.08)
+    box = build_box_model({"FRONT": card_texture(4, 240, 320), "RIGHT": card_texture(5, 160, 320)}, size, "box")
+    on_face = np.abs(np.abs(box.points) - np.asarray(size) / 2) < 1e-6
+    assert np.all(on_face.sum(1) >= 1)
+    axis = np.abs(box.normals).argmax(1)
+    assert np.all(on_face[np.arange(len(axis)), axis])
+    assert np.allclose(box.normals[np.arange(len(axis)), axis], np.sign(box.points[np.arange(len(axis)), axis]))
+    can = build_cylinder_model(card_texture(6, 400, 200), 0.04, 0.1, "can", views=6)
+    radial = can.points[:, [0, 2]] / np.linalg.norm(can.points[:, [0, 2]], axis=1, keepdims=True)
+    assert np.allclose(can.normals[:, [0, 2]], radial, atol=1e-5) and np.all(can.normals[:, 1] == 0)
+    for model in (card, box, can, small_model()):
+        back = read_model(write_native_model(model, tmp_path))
+        assert np.array_equal(back.normals, model.normals) and back.has_normals == model.has_normals
+
+
+@pytest.mark.parametrize("normals, fault", [(np.zeros((40, 3), np.float32), "shaped like the points"),
+                                            (np.full((50, 3), np.nan, np.float32), "finite")])
+def test_native_model_with_bad_normals_is_refused_in_one_line_naming_the_file(tmp_path, normals, fault):
+    m = small_model()
+    path = tmp_path / "bad.moped.npz"
+    np.savez(path, format_version=np.int32(1), name=np.array("bad"), points=m.points, descriptors=m.descriptors,
+             bbox=m.bbox, normals=normals)
+    with pytest.raises(ModelError, match=fault) as caught:
+        read_model(path)
+    assert str(path) in str(caught.value) and "\n" not in str(caught.value)
+
+
 def run_moped(*args):
     return subprocess.run([sys.executable, "-m", "launcher.cli", *args], capture_output=True, text=True)
 

@@ -6,10 +6,15 @@ often fail there (a near rival elsewhere in the database), and the few that pass
 line of sight only to a few percent. Once a pose is known, the rivals that matter are few: guided matching
 (R. Hartley, A. Zisserman, "Multiple View Geometry", 2nd ed., section 11.3; ORB-SLAM's search by projection)
 projects the model under the pose and gives each image keypoint the model point of nearest descriptor among
-those projecting within the fine pass's error bound of it, when it passes the ratio test against the next
+those facing the camera and projecting within the fine pass's error bound of it, when it passes the ratio test against the next
 different point there and is no farther in descriptor space than the farthest match the pose was found
 with. The pose is then refitted on its old and new points (``pose.consensus_refine``, the same bound), and
 kept when ``pose.pose_uncertainty`` leaves its position within ``max_position_sigma`` of its distance.
+
+Where the models know their surface normals (the builders' models), a point on a surface the pose turns
+away from the camera cannot be seen: such a match is no evidence for the pose, and the pose is refitted
+without it before its uncertainty is judged (a single wrong match on a box's far side can otherwise pin an
+undetermined pose 30 degrees off).
 """
 from __future__ import annotations
 
@@ -19,9 +24,9 @@ import numpy as np
 
 from common.detect.config import RansacConfig, VerificationConfig
 from common.detect.features import Features
-from common.detect.geometry import project_points, reprojection_errors_sq
+from common.detect.geometry import facing_camera, project_points, reprojection_errors_sq
 from common.detect.matching import Matches
-from common.detect.pose import Hypothesis, consensus_refine, pose_uncertainty
+from common.detect.pose import Hypothesis, consensus_refine, distinct_points, pose_uncertainty
 from common.models.database import ModelDatabase, normalized_descriptors
 
 if TYPE_CHECKING:  # scipy.spatial takes ~260 ms to import, in every stage process: it is imported when used
@@ -45,12 +50,12 @@ def guided_matches(keypoints: cKDTree, unit: np.ndarray, db: ModelDatabase, h: H
     """Correspondences found by projecting model ``h.model`` under ``h``'s pose: (feature indices, database
     rows). ``keypoints`` is the tree of the frame's keypoints, ``unit`` their descriptors as unit rows;
     keypoints where ``matched`` is set are left out. A keypoint takes the model point of nearest descriptor
-    among those projecting within ``radius`` px, when its squared distance is at most ``max_distance_sq``
+    among those facing the camera (``geometry.facing_camera``) and projecting within ``radius`` px, when its squared distance is at most ``max_distance_sq``
     and ``ratio`` times that of the next point there more than ``same_point_m`` from it."""
     none = np.zeros(0, np.int64), np.zeros(0, np.int64)
     start, stop = int(db.offsets[h.model]), int(db.offsets[h.model + 1])
     uv, z = project_points(K, h.rvec, h.tvec, db.points[start:stop])
-    front = np.nonzero(z > 0)[0]
+    front = np.nonzero((z > 0) & facing_camera(h.rvec, h.tvec, db.points[start:stop], db.normals[start:stop]))[0]
     if len(front) == 0:
         return none
     from scipy.spatial import cKDTree
@@ -81,10 +86,19 @@ def verify_pose(h: Hypothesis, frame: "GuidedSearch", db: ModelDatabase, matches
     indices and database rows), or None when it is dropped. The hypothesis' support is its own matches.
     Only a pose its own inliers leave freer than ``config.guided_above`` of its distance looks for more
     points: one determined better than that moves within its noise (and costs 1-2 ms a pose)."""
-    err = reprojection_errors_sq(K, h.rvec, h.tvec, matches.xyz[h.support], matches.xy[h.support])
-    inliers = h.support[err < fine.max_error_sq]
+    rvec, tvec, support = h.rvec, h.tvec, h.support
+    seen = facing_camera(rvec, tvec, matches.xyz[support], db.normals[matches.row[support]])
+    if not seen.all():  # matches on surfaces turned away: refit on the rest
+        support = support[seen]
+        err = reprojection_errors_sq(K, rvec, tvec, matches.xyz[support], matches.xy[support])
+        refined = consensus_refine(matches.xyz.astype(np.float64), matches.xy.astype(np.float64), K, support,
+                                   support[err < fine.max_error_sq], rvec, tvec, fine, widths=(), rounds=1)
+        if refined is None or distinct_points(matches.xy[refined[2]]) < fine.min_inliers:
+            return None
+        rvec, tvec, _ = refined
+    err = reprojection_errors_sq(K, rvec, tvec, matches.xyz[support], matches.xy[support])
+    inliers = support[err < fine.max_error_sq]
     xyz, xy = matches.xyz[inliers].astype(np.float64), matches.xy[inliers].astype(np.float64)
-    rvec, tvec = h.rvec, h.tvec
     query = row = np.zeros(0, np.int64)
     position, _ = pose_uncertainty(xyz, xy, K, rvec, tvec)
     if config.guided and len(inliers) and position > config.guided_above * float(np.linalg.norm(tvec)):
@@ -106,7 +120,7 @@ def verify_pose(h: Hypothesis, frame: "GuidedSearch", db: ModelDatabase, matches
         position, _ = pose_uncertainty(xyz, xy, K, rvec, tvec)
     if 0 < config.max_position_sigma * float(np.linalg.norm(tvec)) < position:
         return None
-    return Hypothesis(h.model, rvec, tvec, h.support, h.score), query, row
+    return Hypothesis(h.model, rvec, tvec, support, h.score), query, row
 
 
 class GuidedSearch:

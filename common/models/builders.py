@@ -127,7 +127,8 @@ def build_planar_model(image: np.ndarray, width: float, name: str,
     if len(features) < 10:
         raise ValueError(f"planar model {name}: the image has only {len(features)} SIFT features (need 10)")
     xyz, bbox = card_points(features.xy, gray.shape, width)
-    return Model(name, xyz, features.descriptors, bbox)
+    front = np.tile(np.array([0.0, 0.0, -1.0], np.float32), (len(xyz), 1))  # the face looks along -z
+    return Model(name, xyz, features.descriptors, bbox, normals=front)
 
 
 def face_points(xy: np.ndarray, shape: tuple, centre: np.ndarray, right: np.ndarray, down: np.ndarray,
@@ -157,7 +158,7 @@ def build_box_model(faces: dict, size: tuple, name: str, config: ExtractionConfi
     unknown = set(faces) - set(BOX_FACE_NAMES)
     if unknown:
         raise ValueError(f"box model {name}: unknown faces {', '.join(sorted(unknown))}")
-    points, descriptors = [], []
+    points, descriptors, normals = [], [], []
     for face, (centre, right, down, extent) in box_faces(size).items():
         if faces.get(face) is None:
             continue
@@ -165,10 +166,12 @@ def build_box_model(faces: dict, size: tuple, name: str, config: ExtractionConfi
         features = view_features(gray, config, tilts)
         points.append(face_points(features.xy, gray.shape, centre, right, down, extent))
         descriptors.append(features.descriptors)
+        normals.append(np.tile(centre / np.linalg.norm(centre), (len(features), 1)))  # the face's centre lies on its axis
     if not points or sum(len(p) for p in points) < 10:
         raise ValueError(f"box model {name}: the face images have fewer than 10 SIFT features")
     half = np.asarray(size, np.float32) / 2
-    return Model(name, np.concatenate(points), np.concatenate(descriptors), np.stack([-half, half]))
+    return Model(name, np.concatenate(points), np.concatenate(descriptors), np.stack([-half, half]),
+                 normals=np.concatenate(normals))
 
 
 def label_point(u: np.ndarray, v: np.ndarray, label_shape: tuple, radius: float, height: float) -> np.ndarray:
@@ -223,4 +226,6 @@ def build_cylinder_model(label: np.ndarray, radius: float, height: float, name: 
     if sum(len(p) for p in points) < 10:
         raise ValueError(f"cylinder model {name}: the label has fewer than 10 SIFT features")
     half = np.array([radius, height / 2, radius], np.float32)
-    return Model(name, np.concatenate(points), np.concatenate(descriptors), np.stack([-half, half]))
+    xyz = np.concatenate(points)
+    radial = xyz * [1.0, 0.0, 1.0] / radius  # the side's outward normal
+    return Model(name, xyz, np.concatenate(descriptors), np.stack([-half, half]), normals=radial)

@@ -34,18 +34,25 @@ class ModelError(ValueError):
 @dataclass
 class Model:
     """One object model: ``points`` (N, 3) float32 metres, ``descriptors`` (N, 128) uint8; ``source``
-    says how it was made (photos, camera, scale) when a builder knows more than the arrays show."""
+    says how it was made (photos, camera, scale) when a builder knows more than the arrays show;
+    ``normals`` (N, 3) float32, each point's outward surface normal where the builder knows it, zero where
+    it does not (the original's XML models, SfM): a point is seen only from the side its normal points to."""
     name: str
     points: np.ndarray
     descriptors: np.ndarray
     bbox: np.ndarray = None  # (2, 3): min corner, max corner
     source: str = ""
+    normals: np.ndarray = None
 
     def __post_init__(self):
         self.points = np.ascontiguousarray(self.points, dtype=np.float32).reshape(-1, 3)
         self.descriptors = np.ascontiguousarray(self.descriptors, dtype=np.uint8).reshape(-1, 128)
         if len(self.points) != len(self.descriptors):
             raise ValueError(f"model {self.name}: {len(self.points)} points but {len(self.descriptors)} descriptors")
+        self.normals = (np.zeros_like(self.points) if self.normals is None
+                        else np.ascontiguousarray(self.normals, dtype=np.float32).reshape(-1, 3))
+        if len(self.normals) != len(self.points):
+            raise ValueError(f"model {self.name}: {len(self.points)} points but {len(self.normals)} normals")
         if self.bbox is None:
             self.bbox = (np.stack([self.points.min(0), self.points.max(0)]) if len(self.points)
                          else np.zeros((2, 3), np.float32))
@@ -53,7 +60,11 @@ class Model:
 
     @property
     def nbytes(self) -> int:
-        return self.points.nbytes + self.descriptors.nbytes + self.bbox.nbytes
+        return self.points.nbytes + self.descriptors.nbytes + self.bbox.nbytes + self.normals.nbytes
+
+    @property
+    def has_normals(self) -> bool:
+        return bool(np.any(self.normals))
 
     def bbox_corners(self) -> np.ndarray:
         """The eight corners (8, 3) of the bounding box (``box_corners``), float32."""
@@ -133,7 +144,8 @@ def write_native_model(model: Model, directory: str | Path) -> Path:
     with open(path, "wb") as f:
         np.savez(f, format_version=np.int32(FORMAT_VERSION), name=np.array(model.name),
                  points=model.points, descriptors=model.descriptors, bbox=model.bbox,
-                 **({"source": np.array(model.source)} if model.source else {}))
+                 **({"source": np.array(model.source)} if model.source else {}),
+                 **({"normals": model.normals} if model.has_normals else {}))
     return path
 
 
@@ -146,6 +158,7 @@ def read_native_model(path: str | Path) -> Model:
                 raise ModelError(f"model file {path}: format version {version}, expected {FORMAT_VERSION}")
             arrays = {k: data[k] for k in ("name", "points", "descriptors", "bbox")}
             source = str(data["source"]) if "source" in data.files else ""
+            normals = data["normals"] if "normals" in data.files else None
     except ModelError:
         raise
     except KeyError as exc:
@@ -161,7 +174,11 @@ def read_native_model(path: str | Path) -> Model:
         if points.dtype.kind not in "fiu" or points.ndim != 2 or points.shape[1] != 3 \
                 or not np.all(np.isfinite(points)):
             raise ValueError(f"points must be (N, 3) finite numbers, got {points.shape} {points.dtype}")
-        return Model(str(arrays["name"]), arrays["points"], arrays["descriptors"], arrays["bbox"], source)
+        if normals is not None and (normals.dtype.kind != "f" or normals.shape != points.shape
+                                    or not np.all(np.isfinite(normals))):
+            raise ValueError(f"normals must be finite numbers shaped like the points {points.shape}, got "
+                             f"{normals.shape} {normals.dtype}")
+        return Model(str(arrays["name"]), arrays["points"], arrays["descriptors"], arrays["bbox"], source, normals)
     except ValueError as exc:
         raise ModelError(f"model file {path}: {exc}") from None
 
@@ -200,6 +217,8 @@ class ModelDatabase:
             np.concatenate([m.descriptors for m in self.models]) if self.models else np.zeros((0, 128), np.uint8))
         self.points = (np.concatenate([m.points for m in self.models]) if self.models
                        else np.zeros((0, 3), np.float32))
+        self.normals = (np.concatenate([m.normals for m in self.models]) if self.models
+                        else np.zeros((0, 3), np.float32))
 
     @property
     def names(self) -> list[str]:
@@ -242,13 +261,13 @@ def load_database(source: str | Path | list) -> tuple[ModelDatabase, list[str]]:
 
 
 def database_hash(db: ModelDatabase) -> str:
-    """The content hash (32 hex digits of SHA-256) of a database: its models' names, points, descriptors
-    and boxes, in order. Every message of a graph names it, so that indices into one database are never
+    """The content hash (32 hex digits of SHA-256) of a database: its models' names, points, descriptors,
+    boxes and (where a model has them) normals, in order. Every message of a graph names it, so that indices into one database are never
     read against another."""
     h = hashlib.sha256(f"moped-db-v{FORMAT_VERSION}".encode())
     for m in db.models:
         for part in (m.name.encode(), m.points.astype("<f4").tobytes(), m.descriptors.tobytes(),
-                     m.bbox.astype("<f4").tobytes()):
+                     m.bbox.astype("<f4").tobytes(), *([m.normals.astype("<f4").tobytes()] if m.has_normals else [])):
             h.update(len(part).to_bytes(8, "little"))
             h.update(part)
     return h.hexdigest()[:32]
