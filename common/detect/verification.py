@@ -6,10 +6,11 @@ often fail there (a near rival elsewhere in the database), and the few that pass
 line of sight only to a few percent. Once a pose is known, the rivals that matter are few: guided matching
 (R. Hartley, A. Zisserman, "Multiple View Geometry", 2nd ed., section 11.3; ORB-SLAM's search by projection)
 projects the model under the pose and gives each image keypoint the model point of nearest descriptor among
-those facing the camera and projecting within the fine pass's error bound of it, when it passes the ratio test against the next
-different point there and is no farther in descriptor space than the farthest match the pose was found
-with. The pose is then refitted on its old and new points (``pose.consensus_refine``, the same bound), and
-kept when ``pose.pose_uncertainty`` leaves its position within ``max_position_sigma`` of its distance.
+those facing the camera and projecting within the fine pass's error bound of it, when it passes the ratio
+test against the next different point there and is no farther in descriptor space than the farthest match
+the pose was found with. The pose is then refitted on its old and new points (``pose.consensus_refine``,
+the same bound), and kept when ``pose.pose_uncertainty`` leaves its position within
+``max_position_sigma`` of its distance.
 
 Where the models know their surface normals (the builders' models), a point on a surface the pose turns
 away from the camera cannot be seen: such a match is no evidence for the pose, and the pose is refitted
@@ -50,12 +51,14 @@ def guided_matches(keypoints: cKDTree, unit: np.ndarray, db: ModelDatabase, h: H
     """Correspondences found by projecting model ``h.model`` under ``h``'s pose: (feature indices, database
     rows). ``keypoints`` is the tree of the frame's keypoints, ``unit`` their descriptors as unit rows;
     keypoints where ``matched`` is set are left out. A keypoint takes the model point of nearest descriptor
-    among those facing the camera (``geometry.facing_camera``) and projecting within ``radius`` px, when its squared distance is at most ``max_distance_sq``
-    and ``ratio`` times that of the next point there more than ``same_point_m`` from it."""
+    among those facing the camera (``geometry.facing_camera``) and projecting within ``radius`` px, when its
+    squared distance is at most ``max_distance_sq`` and ``ratio`` times that of the next point there more
+    than ``same_point_m`` from it."""
     none = np.zeros(0, np.int64), np.zeros(0, np.int64)
     start, stop = int(db.offsets[h.model]), int(db.offsets[h.model + 1])
     uv, z = project_points(K, h.rvec, h.tvec, db.points[start:stop])
-    front = np.nonzero((z > 0) & facing_camera(h.rvec, h.tvec, db.points[start:stop], db.normals[start:stop]))[0]
+    seen = facing_camera(h.rvec, h.tvec, db.points[start:stop], db.normals[start:stop])
+    front = np.nonzero((z > 0) & seen)[0]
     if len(front) == 0:
         return none
     from scipy.spatial import cKDTree

@@ -166,7 +166,7 @@ def build_box_model(faces: dict, size: tuple, name: str, config: ExtractionConfi
         features = view_features(gray, config, tilts)
         points.append(face_points(features.xy, gray.shape, centre, right, down, extent))
         descriptors.append(features.descriptors)
-        normals.append(np.tile(centre / np.linalg.norm(centre), (len(features), 1)))  # the face's centre lies on its axis
+        normals.append(np.tile(centre / np.linalg.norm(centre), (len(features), 1)))  # centre: on the face's axis
     if not points or sum(len(p) for p in points) < 10:
         raise ValueError(f"box model {name}: the face images have fewer than 10 SIFT features")
     half = np.asarray(size, np.float32) / 2

@@ -267,7 +267,8 @@ def database_hash(db: ModelDatabase) -> str:
     h = hashlib.sha256(f"moped-db-v{FORMAT_VERSION}".encode())
     for m in db.models:
         for part in (m.name.encode(), m.points.astype("<f4").tobytes(), m.descriptors.tobytes(),
-                     m.bbox.astype("<f4").tobytes(), *([m.normals.astype("<f4").tobytes()] if m.has_normals else [])):
+                     m.bbox.astype("<f4").tobytes(),
+                     *([m.normals.astype("<f4").tobytes()] if m.has_normals else [])):
             h.update(len(part).to_bytes(8, "little"))
             h.update(part)
     return h.hexdigest()[:32]
