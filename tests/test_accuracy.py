@@ -36,8 +36,8 @@ def held_out(tmp_path_factory):
     return {r["condition"]: r for r in rows}
 
 
-@pytest.mark.xfail(strict=True, reason="seed 1000 reports 20 cards, 2 of them 12-14 degrees off (0.90); the 8 "
-                                       "held-out seeds together 0.987 (README, Accuracy)")
+@pytest.mark.xfail(strict=True, reason="seed 1000 reports 19 cards, one of them 15 degrees off a card 23% visible "
+                                       "(0.947); the 8 held-out seeds together 0.993 (README, Accuracy)")
 def test_held_out_cards_at_least_80px_are_reported_with_precision_0_99(held_out):
     r = held_out[CARDS_80]
     assert r["detections"] >= 10 and r["precision"] >= 0.99
@@ -49,7 +49,7 @@ def test_held_out_boxes_and_cans_are_reported_within_1cm_3deg_with_precision_0_9
 
 
 @pytest.mark.xfail(strict=True, reason="seed 1000 finds 16 of its 19 cards (0.84); the 8 held-out seeds "
-                                       "together find 0.92 (README, Accuracy)")
+                                       "together find 0.90 (README, Accuracy)")
 def test_held_out_cards_at_least_80px_are_found_with_recall_0_9(held_out):
     assert held_out[CARDS_80]["recall"] >= 0.9
 
