@@ -44,16 +44,19 @@ def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 def facing_camera(rvec: np.ndarray, tvec: np.ndarray, X: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Whether each object point X (N, 3) with outward ``normals`` (N, 3) faces the camera under the pose
     (its normal points to the camera's side of its tangent plane); True where the normal is unknown (0)."""
+    n = np.asarray(normals, dtype=np.float64) @ rvec_to_matrix(rvec).T
+    return (np.einsum("ij,ij->i", n, camera_points(rvec, tvec, X)) < 0) | ~np.any(normals, axis=1)
+
+
+def camera_points(rvec: np.ndarray, tvec: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Object points X (N, 3) in the camera frame under the pose: R X + t, float64."""
     R = rvec_to_matrix(rvec)
-    Xc = np.asarray(X, dtype=np.float64) @ R.T + np.asarray(tvec, dtype=np.float64).reshape(1, 3)
-    n = np.asarray(normals, dtype=np.float64) @ R.T
-    return (np.einsum("ij,ij->i", n, Xc) < 0) | ~np.any(normals, axis=1)
+    return np.asarray(X, dtype=np.float64) @ R.T + np.asarray(tvec, dtype=np.float64).reshape(1, 3)
 
 
 def project_points(K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pinhole projection of object points X (N, 3): pixels (N, 2) and camera-frame depths (N,)."""
-    R = rvec_to_matrix(rvec)
-    Xc = np.asarray(X, dtype=np.float64) @ R.T + np.asarray(tvec, dtype=np.float64).reshape(1, 3)
+    Xc = camera_points(rvec, tvec, X)
     z = Xc[:, 2]
     zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
     uv = np.empty((len(Xc), 2))

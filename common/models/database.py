@@ -262,8 +262,8 @@ def load_database(source: str | Path | list) -> tuple[ModelDatabase, list[str]]:
 
 def database_hash(db: ModelDatabase) -> str:
     """The content hash (32 hex digits of SHA-256) of a database: its models' names, points, descriptors,
-    boxes and (where a model has them) normals, in order. Every message of a graph names it, so that indices into one database are never
-    read against another."""
+    boxes and (where a model has them) normals, in order. Every message of a graph names it, so that
+    indices into one database are never read against another."""
     h = hashlib.sha256(f"moped-db-v{FORMAT_VERSION}".encode())
     for m in db.models:
         for part in (m.name.encode(), m.points.astype("<f4").tobytes(), m.descriptors.tobytes(),
