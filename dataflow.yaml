@@ -40,7 +40,7 @@ nodes:
     inputs: {clusters: merging/clusters}
     outputs: [hypotheses]
   - id: filtering
-    inputs: {matches: matching/matches, hypotheses: fine/hypotheses}
+    inputs: {matches: matching/matches, hypotheses: fine/hypotheses, frames: source/frames}  # frames: a plane's face
     outputs: [detections]
   - id: sink
     inputs: {detections: filtering/detections}

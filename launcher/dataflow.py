@@ -38,7 +38,8 @@ STAGES: dict[str, tuple[dict[str, str], list[str]]] = {
     "coarse": ({"clusters": "clustering/clusters"}, ["hypotheses"]),
     "merging": ({"matches": "matching/matches", "hypotheses": "coarse/hypotheses"}, ["clusters"]),
     "fine": ({"clusters": "merging/clusters"}, ["hypotheses"]),
-    "filtering": ({"matches": "matching/matches", "hypotheses": "fine/hypotheses"}, ["detections"]),
+    "filtering": ({"matches": "matching/matches", "hypotheses": "fine/hypotheses", "frames": "source/frames"},
+                  ["detections"]),
     "sink": ({"detections": "filtering/detections"}, []),
 }
 QUEUE_POLICIES = ("backpressure", "drop-oldest")

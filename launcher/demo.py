@@ -1,7 +1,7 @@
 """The embedded default input: a short synthetic sequence of planar cards, made here, nothing downloaded.
 
 Three card models (``moped model build planar`` on generated textures) and eight frames of a camera sliding
-past the cards, written once to a cache folder (``$XDG_CACHE_HOME/moped-flow/demo-v2``, else ``~/.cache``).
+past the cards, written once to a cache folder (``$XDG_CACHE_HOME/moped-flow/demo-v3``, else ``~/.cache``).
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from common.detect.camera import Camera
 from common.models.database import cache_dir, write_native_model
 from common.scenes.synthetic import CardPlacement, card_texture, render_scene
 
-VERSION = "demo-v2"  # v2: models with simulated oblique views
+VERSION = "demo-v3"  # v2: models with simulated oblique views; v3: with their faces
 CAMERA = Camera(700.0, 700.0, 320.0, 240.0, width=640, height=480)
 CARDS = [  # (texture seed, width m, rvec, position on the table plane)
     (11, 0.16, (0.35, 0.15, 0.05), (-0.12, -0.02, 0.62)),

@@ -36,8 +36,8 @@ def held_out(tmp_path_factory):
     return {r["condition"]: r for r in rows}
 
 
-@pytest.mark.xfail(strict=True, reason="seed 1000 reports 19 cards, one of them 15 degrees off a card 23% visible "
-                                       "(0.947); the 8 held-out seeds together 0.993 (README, Accuracy)")
+@pytest.mark.xfail(strict=True, reason="seed 1000 reports 20 cards, one of them 15 degrees off a card 23% visible "
+                                       "(0.95); the 24 held-out seeds together 0.994 (README, Accuracy)")
 def test_held_out_cards_at_least_80px_are_reported_with_precision_0_99(held_out):
     r = held_out[CARDS_80]
     assert r["detections"] >= 10 and r["precision"] >= 0.99
@@ -48,8 +48,8 @@ def test_held_out_boxes_and_cans_are_reported_within_1cm_3deg_with_precision_0_9
     assert r["detections"] >= 8 and r["precision"] >= 0.98
 
 
-@pytest.mark.xfail(strict=True, reason="seed 1000 finds 16 of its 19 cards (0.84); the 8 held-out seeds "
-                                       "together find 0.90 (README, Accuracy)")
+@pytest.mark.xfail(strict=True, reason="seed 1000 finds 17 of its 19 cards (0.89); the 24 held-out seeds "
+                                       "together find 0.96 (README, Accuracy)")
 def test_held_out_cards_at_least_80px_are_found_with_recall_0_9(held_out):
     assert held_out[CARDS_80]["recall"] >= 0.9
 

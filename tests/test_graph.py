@@ -180,6 +180,60 @@ def test_real_frames_through_the_graph_equal_in_process_with_an_attached_worker_
     assert garbage and all("not msgpack" in line or "not a message" in line for line in garbage)
 
 
+def small_tilted_cards(tmp_path):
+    """Three planar models (the builder's, with their faces) and a 1280x720 PNG of them 62-80 px wide, tilted
+    15-55 degrees, whose keypoints leave two of them two-fold ambiguous: (models, images, camera, cards)."""
+    import cv2
+    from bench.scenes import Card, Nuisance, card_face, render
+    from common.detect.camera import Camera
+    from common.models.builders import build_planar_model
+    from common.models.database import write_native_model
+    camera, width, rng = Camera(1000.0, 1000.0, 640.0, 360.0, width=1280, height=720), 0.1, np.random.default_rng(3)
+    models, images = tmp_path / "models", tmp_path / "images"
+    images.mkdir()
+    cards = []
+    for i, seed in enumerate((7, 8, 9)):
+        write_native_model(build_planar_model(card_face(seed), width, f"card{seed}"), models)
+        z = camera.fx * width / rng.uniform(62, 80)
+        u, v = 250 + 390 * i + rng.uniform(-50, 50), rng.uniform(200, 520)
+        tvec = z * np.array([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, 1.0])
+        tilt, axis = np.radians(rng.uniform(15, 55)), rng.uniform(0, 2 * np.pi)
+        rvec = tilt * np.array([np.cos(axis), np.sin(axis), 0.0]) + np.array([0.0, 0.0, rng.uniform(-0.5, 0.5)])
+        cards.append(Card(seed, width, rvec, tvec, f"card{seed}", 1.0, 0.0, card_face(seed)))
+    frame = render(cards, camera, 3, Nuisance(light=0.15, blur=0.8, noise=2.5, jpeg=90, occluders=0))
+    cv2.imwrite(str(images / "cards.png"), frame.image)
+    return models, images, camera, cards
+
+
+def test_small_cards_left_two_poses_by_their_keypoints_are_decided_by_their_faces_alike_in_the_graph(tmp_path):
+    """The fine pass hands on both poses of the ambiguous cards, the filtering stage decides them on the
+    frame's pixels (it reads the frames the source sends): the graph reports what the in-process pipeline
+    does, and the decided cards at their true poses."""
+    from common.detect.clustering import cluster_matches
+    from common.detect.features import extract_features, to_gray
+    from common.detect.geometry import rotation_angle_deg, rvec_to_matrix
+    from common.detect.matching import match_features
+    from common.detect.merging import merge_clusters
+    from common.detect.pose import estimate_poses
+    models, images, camera, cards = small_tilted_cards(tmp_path)
+    db, _ = load_database(models)
+    detector, gray = Detector(db, camera), to_gray(read_image(images / "cards.png"))
+    cfg, K = detector.config, camera.K
+    matches = match_features(extract_features(gray, cfg.extraction, camera), detector.index)
+    coarse = estimate_poses(cluster_matches(matches, cfg.clustering), K, cfg.coarse, cfg.seed, 0)
+    fine = estimate_poses(merge_clusters(matches, coarse, K, cfg.merge), K, cfg.fine, cfg.seed, 1)
+    ambiguous = {db.names[h.model] for h in fine if len(h.mirror)}
+    assert len(ambiguous) >= 2
+    reference = in_process(models, camera, [images / "cards.png"])
+    truth = {c.model: c for c in cards}
+    decided = [o for o in reference[0] if o.model in ambiguous]
+    assert len(decided) >= 2 and all(
+        rotation_angle_deg(rvec_to_matrix(o.rvec), rvec_to_matrix(truth[o.model].rvec)) < 3.0
+        and np.linalg.norm(o.tvec - truth[o.model].tvec) < 0.02 for o in decided)
+    launch = Launch("--models", str(models), "--intrinsics", "1000,1000,640,360", "--source", f"images:{images}")
+    assert_same(launch.results(), reference)
+
+
 def graph_processes(endpoint):
     """PIDs of processes whose command line names the graph's endpoint (the stages)."""
     pids = []

@@ -132,6 +132,43 @@ def test_native_model_with_bad_normals_is_refused_in_one_line_naming_the_file(tm
     assert str(path) in str(caught.value) and "\n" not in str(caught.value)
 
 
+def test_a_planar_models_face_spans_its_card_and_survives_the_native_file(tmp_path):
+    """The planar builder keeps its face image (area-averaged to 256 px at most): the outer corners of the
+    face's pixels map onto the card's corners, the pixels are OpenCV's INTER_AREA shrink of the picture, and
+    a native file gives face and mapping back exactly; faces change the database's content hash."""
+    import cv2
+    from common.models.database import database_hash
+    picture = card_texture(3, 400, 300)
+    card = build_planar_model(picture, 0.2, "card3")
+    (face,) = card.faces
+    assert face.image.shape == (192, 256)
+    gray = cv2.cvtColor(picture, cv2.COLOR_BGR2GRAY)
+    assert np.array_equal(face.image, cv2.resize(gray, (256, 192), interpolation=cv2.INTER_AREA))
+    corners = face.to_model @ np.array([[-0.5, -0.5, 1.0], [255.5, 191.5, 1.0]]).T
+    np.testing.assert_allclose(corners.T, card.bbox, atol=1e-9)
+    np.testing.assert_allclose(face.normal, [0, 0, -1])
+    back = read_model(write_native_model(card, tmp_path))
+    assert np.array_equal(back.faces[0].image, face.image) and np.array_equal(back.faces[0].to_model, face.to_model)
+    assert read_model(write_native_model(small_model(), tmp_path)).faces == []
+    faceless = Model(card.name, card.points, card.descriptors, card.bbox, normals=card.normals)
+    assert database_hash(ModelDatabase([faceless])) != database_hash(ModelDatabase([card]))
+
+
+@pytest.mark.parametrize("image, to_model, fault", [
+    (np.zeros((20, 20), np.float32), np.eye(3), "face 0 must be a uint8 image"),
+    (np.zeros(400, np.uint8), np.eye(3), r"face 0: a face image must be \(H, W\)"),
+    (np.zeros((20, 20), np.uint8), np.zeros((3, 3)), "face 0: a face's to_model must be"),
+    (np.zeros((20, 20), np.uint8), np.eye(2), "face 0: a face's to_model must be")])
+def test_native_model_with_a_bad_face_is_refused_in_one_line_naming_the_file(tmp_path, image, to_model, fault):
+    m = small_model()
+    path = tmp_path / "bad.moped.npz"
+    np.savez(path, format_version=np.int32(1), name=np.array("bad"), points=m.points, descriptors=m.descriptors,
+             bbox=m.bbox, face0_image=image, face0_to_model=to_model)
+    with pytest.raises(ModelError, match=fault) as caught:
+        read_model(path)
+    assert str(path) in str(caught.value) and "\n" not in str(caught.value)
+
+
 def run_moped(*args):
     return subprocess.run([sys.executable, "-m", "launcher.cli", *args], capture_output=True, text=True)
 

@@ -327,3 +327,19 @@ def project_to_image(camera: Camera, points: np.ndarray, rvec, tvec) -> np.ndarr
     px, _ = cv2.projectPoints(np.asarray(points, np.float64).reshape(-1, 3), rvec, tvec, camera.raw_K,
                               camera.dist_coeffs)
     return px.reshape(-1, 2)
+
+
+def pinhole_crop(camera: Camera, image: np.ndarray, x0: int, y0: int, x1: int,
+                 y1: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pinhole model's view (what ``K`` images) of pixels [x0, x1) x [y0, y1), sampled from ``image`` as it
+    comes, and which of them the image holds (uint8 0/1): the image's own pixels when it needs no rectifying."""
+    if not camera.rectifies:
+        crop = image[y0:y1, x0:x1]
+        return crop, np.ones(crop.shape[:2], np.uint8)
+    u, v = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+    rays = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1).reshape(-1, 3)
+    raw = project_to_image(camera, rays, np.zeros(3), np.zeros(3)).reshape(u.shape + (2,)).astype(np.float32)
+    crop = cv2.remap(image, raw[..., 0], raw[..., 1], cv2.INTER_LINEAR)
+    held = cv2.remap(np.ones(image.shape[:2], np.uint8), raw[..., 0], raw[..., 1], cv2.INTER_NEAREST,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return crop, held

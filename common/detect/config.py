@@ -106,7 +106,8 @@ class RansacConfig:
     a hypothesis needs at least ``min_inliers`` of them. ``max_objects`` hypotheses are sought per cluster.
     A planar consensus whose mirror pose (the other IPPE solution) is more than ``max_ambiguity_deg`` away
     and less than ``min_evidence`` worse (twice the log-likelihood ratio, ``pose.plane_ambiguity``) is
-    two-fold ambiguous and gives no hypothesis (``min_evidence`` 0 turns this off).
+    two-fold ambiguous: its hypothesis carries both poses, and step 7 keeps the one the plane's appearance
+    supports by ``min_evidence`` (``appearance``), or neither (``min_evidence`` 0 turns this off).
     """
     iterations: int = 100
     lm_iterations: int = 200

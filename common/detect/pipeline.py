@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.detect.appearance import resolve_plane_poses
 from common.detect.camera import Camera
 from common.detect.clustering import cluster_matches
 from common.detect.config import DetectorConfig
@@ -91,9 +92,13 @@ def to_detections(db: ModelDatabase, matches: Matches, hypotheses: list[Hypothes
 
 
 def final_objects(db: ModelDatabase, features: Features, matches: Matches, fine: list[Hypothesis],
-                  K: np.ndarray, config: DetectorConfig, corners: list[np.ndarray]) -> list[Detection]:
-    """Step 7 on the fine pass's hypotheses: ``filter_poses``, then ``verify_poses``, as detections (the
-    in-process pipeline and the filtering stage both end a frame here)."""
+                  camera: Camera, config: DetectorConfig, corners: list[np.ndarray],
+                  gray: np.ndarray | None) -> list[Detection]:
+    """Step 7 on the fine pass's hypotheses: ``resolve_plane_poses`` (on the frame's grayscale image
+    ``gray``; None drops every two-fold ambiguous plane), ``filter_poses``, then ``verify_poses``, as
+    detections (the in-process pipeline and the filtering stage both end a frame here)."""
+    K = camera.K
+    fine = resolve_plane_poses(fine, db, matches.xyz, gray, camera, config.fine.min_evidence)
     final = filter_poses(matches, fine, K, config.filter, corners)
     verified, final = verify_poses(features, db, matches, final, K, config.fine, config.verification,
                                    config.matching.same_point_m)
@@ -123,7 +128,8 @@ class Detector:
             timings[step] = (now - clock) * 1000.0
             clock = now
 
-        features = extract_features(to_gray(image), cfg.extraction, self.camera)
+        gray = to_gray(image)
+        features = extract_features(gray, cfg.extraction, self.camera)
         lap("extract")
         matches = match_features(features, self.index)
         lap("match")
@@ -135,7 +141,7 @@ class Detector:
         lap("merge")
         fine = estimate_poses(merged, K, cfg.fine, cfg.seed, pass_index=1, pool=self.pool)
         lap("fine")
-        objects = final_objects(self.db, features, matches, fine, K, cfg, self.corners)
+        objects = final_objects(self.db, features, matches, fine, self.camera, cfg, self.corners, gray)
         lap("filter")
         counts = {"features": len(features), "matches": len(matches),
                   "clustered": int(sum(c.size for c in clusters)), "clusters": len(clusters),

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Executor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -24,12 +24,15 @@ from common.detect.geometry import point_keys, reprojection_errors_sq, rotation_
 @dataclass
 class Hypothesis:
     """A pose of one model instance: (rvec, tvec) takes object points into the camera frame.
-    ``support`` indexes the frame's Matches; ``score`` is filled in by the merging steps."""
+    ``support`` indexes the frame's Matches; ``score`` is filled in by the merging steps. ``mirror``
+    (6,: rvec, tvec) is set when the support is a plane that fits this pose and that one about equally
+    well (``ambiguous_mirror``): step 7 then picks one by the plane's appearance, or neither."""
     model: int
     rvec: np.ndarray
     tvec: np.ndarray
     support: np.ndarray
     score: float = 0.0
+    mirror: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def ransac_seed(seed: int, pass_index: int, cluster_id: int, attempt: int) -> int:
@@ -162,13 +165,20 @@ def plane_ambiguity(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.nda
     variance: twice the log-likelihood ratio of the two under Gaussian noise. (inf, 0) when the points
     are not planar or LM from both solutions comes back to the pose (the mirror is no minimum). Each
     keypoint position counts once (``one_per_position``)."""
+    return plane_mirror(xyz, xy, K, rvec, tvec, config)[:2]
+
+
+def plane_mirror(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
+                 config: RansacConfig) -> tuple[float, float, np.ndarray | None]:
+    """``plane_ambiguity``'s (evidence, angle) and the mirror pose (6,: rvec, tvec; None where there is
+    none)."""
     xyz, xy = one_per_position(xyz, xy, K, rvec, tvec)
     if not is_planar(xyz) or len(xyz) < 7:
-        return float("inf"), 0.0
+        return float("inf"), 0.0, None
     try:
         n, rvecs, tvecs, _ = cv2.solvePnPGeneric(xyz, xy, K, None, flags=cv2.SOLVEPNP_IPPE)
     except cv2.error:
-        return float("inf"), 0.0
+        return float("inf"), 0.0, None
     own = msac_cost(xyz, xy, K, rvec, tvec, config.max_error_sq)
     # The noise variance from the median squared residual (a 2-D Gaussian's is 2 ln 2 sigma^2), robust to
     # the few consensus points near the error bound; at least (0.2 px)^2, SIFT's own precision.
@@ -180,9 +190,9 @@ def plane_ambiguity(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.nda
         if t[2] > 0:
             mirrors.append((rotation_angle_deg(R, rvec_to_matrix(r)), r, t))
     if not mirrors or max(m[0] for m in mirrors) < 1.0:
-        return float("inf"), 0.0  # both solutions lead back to the pose: no mirror minimum
+        return float("inf"), 0.0, None  # both solutions lead back to the pose: no mirror minimum
     angle, r, t = max(mirrors, key=lambda m: m[0])
-    return (msac_cost(xyz, xy, K, r, t, config.max_error_sq) - own) / variance, angle
+    return (msac_cost(xyz, xy, K, r, t, config.max_error_sq) - own) / variance, angle, np.concatenate([r, t])
 
 
 def msac_cost(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
@@ -192,12 +202,13 @@ def msac_cost(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, 
     return float(np.sum(np.minimum(reprojection_errors_sq(K, rvec, tvec, xyz, xy), max_error_sq)))
 
 
-def is_mirror_ambiguous(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
-                        config: RansacConfig) -> bool:
-    """Whether a planar consensus cannot tell its pose from the mirror pose: the mirror is more than
-    ``max_ambiguity_deg`` away and less than ``min_evidence`` less likely (``plane_ambiguity``)."""
-    evidence, angle = plane_ambiguity(xyz, xy, K, rvec, tvec, config)
-    return angle > config.max_ambiguity_deg and evidence < config.min_evidence
+def ambiguous_mirror(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
+                     config: RansacConfig) -> np.ndarray | None:
+    """The mirror pose (6,: rvec, tvec) of a planar consensus that cannot tell its pose from it: the
+    mirror is more than ``max_ambiguity_deg`` away and less than ``min_evidence`` less likely
+    (``plane_ambiguity``); None otherwise."""
+    evidence, angle, mirror = plane_mirror(xyz, xy, K, rvec, tvec, config)
+    return mirror if angle > config.max_ambiguity_deg and evidence < config.min_evidence else None
 
 
 def prior_refine(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates: np.ndarray, prior: np.ndarray,
@@ -280,10 +291,9 @@ def estimate_cluster_poses(cluster: Cluster, K: np.ndarray, config: RansacConfig
         rvec, tvec, inl = refined
         if distinct_points(xy[inl]) < config.min_inliers or tvec[2] <= 0:
             break
-        if config.min_evidence > 0 and is_mirror_ambiguous(xyz[inl], xy[inl], K, rvec, tvec, config):
-            remaining = np.setdiff1d(remaining, inl, assume_unique=True)
-            continue  # neither of the plane's two poses is reported
-        found.append(Hypothesis(cluster.model, rvec, tvec, cluster.idx[inl]))
+        mirror = ambiguous_mirror(xyz[inl], xy[inl], K, rvec, tvec, config) if config.min_evidence > 0 else None
+        found.append(Hypothesis(cluster.model, rvec, tvec, cluster.idx[inl],
+                                mirror=np.zeros(0) if mirror is None else mirror))
         remaining = np.setdiff1d(remaining, inl, assume_unique=True)
     return found
 

@@ -15,7 +15,7 @@ import numpy as np
 from common.detect.config import ExtractionConfig
 from common.detect.features import Features, extract_features, to_gray
 from common.detect.geometry import BOX_FACE_NAMES, box_faces, rvec_to_matrix
-from common.models.database import Model
+from common.models.database import Face, Model
 from common.scenes.render import Cylinder, Placement, look_at, ray_cylinder, render_objects  # render draws in this module's frames
 
 # Simulated tilts t = 1 / cos(theta): 45 and 60 degrees; longitudes every 72 / t degrees (ASIFT's sampling).
@@ -128,7 +128,14 @@ def build_planar_model(image: np.ndarray, width: float, name: str,
         raise ValueError(f"planar model {name}: the image has only {len(features)} SIFT features (need 10)")
     xyz, bbox = card_points(features.xy, gray.shape, width)
     front = np.tile(np.array([0.0, 0.0, -1.0], np.float32), (len(xyz), 1))  # the face looks along -z
-    return Model(name, xyz, features.descriptors, bbox, normals=front)
+    return Model(name, xyz, features.descriptors, bbox, normals=front, faces=[card_face_of(gray, width)])
+
+
+def card_face_of(gray: np.ndarray, width: float) -> Face:
+    """The printed face of ``card_points``' card: its image and the mapping of its pixels onto the card."""
+    h, w = gray.shape[:2]
+    s = width / w
+    return Face.shrunk(gray, np.array([[s, 0.0, (0.5 - w / 2.0) * s], [0.0, s, (0.5 - h / 2.0) * s], [0.0, 0.0, 0.0]]))
 
 
 def face_points(xy: np.ndarray, shape: tuple, centre: np.ndarray, right: np.ndarray, down: np.ndarray,

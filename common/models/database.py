@@ -31,18 +31,67 @@ class ModelError(ValueError):
     """A model file that cannot be read; the message names the file and the fault."""
 
 
+FACE_MAX_SIDE = 256  # px: a face is kept this small (its appearance decides only where it is seen small)
+
+
+@dataclass
+class Face:
+    """A flat, printed side of a model: ``image`` (H, W) uint8 grayscale, and ``to_model`` (3, 3) float64
+    taking a face pixel (u, v, 1) (OpenCV's convention: pixel centres at integers) to its model point
+    (columns: the model-frame step of one pixel along u, along v, and the point of pixel (0, 0))."""
+    image: np.ndarray
+    to_model: np.ndarray
+
+    def __post_init__(self):
+        self.image = np.ascontiguousarray(self.image, dtype=np.uint8)
+        self.to_model = np.asarray(self.to_model, dtype=np.float64)
+        if self.image.ndim != 2 or min(self.image.shape) < 8:
+            raise ValueError(f"a face image must be (H, W) grayscale, at least 8 px a side, got {self.image.shape}")
+        if self.to_model.shape != (3, 3) or not np.all(np.isfinite(self.to_model)) \
+                or np.linalg.norm(np.cross(self.to_model[:, 0], self.to_model[:, 1])) <= 0:
+            raise ValueError("a face's to_model must be a finite (3, 3) mapping onto a plane")
+
+    @property
+    def normal(self) -> np.ndarray:
+        """The face's outward normal (the side its image is seen from: u right, v down, looking along +n)."""
+        n = np.cross(self.to_model[:, 0], self.to_model[:, 1])
+        return -n / np.linalg.norm(n)
+
+    def contains(self, points: np.ndarray, tolerance: float) -> bool:
+        """Whether every model point (N, 3) lies within ``tolerance`` metres of the face's plane."""
+        d = (np.asarray(points, np.float64) - self.to_model[:, 2]) @ self.normal
+        return bool(len(d)) and float(np.max(np.abs(d))) <= tolerance
+
+    @classmethod
+    def shrunk(cls, image: np.ndarray, to_model: np.ndarray, max_side: int = FACE_MAX_SIDE) -> "Face":
+        """The face of ``image`` (grayscale) and its mapping, area-averaged to at most ``max_side`` px."""
+        f = min(1.0, max_side / max(image.shape[:2]))
+        if f >= 1.0:
+            return cls(image, to_model)
+        import cv2
+        small = cv2.resize(image, (max(8, round(image.shape[1] * f)), max(8, round(image.shape[0] * f))),
+                           interpolation=cv2.INTER_AREA)
+        sx, sy = image.shape[1] / small.shape[1], image.shape[0] / small.shape[0]
+        # small pixel (u, v) covers image pixels around ((u + 0.5) sx - 0.5, (v + 0.5) sy - 0.5)
+        scale = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
+        return cls(small, np.asarray(to_model, np.float64) @ scale)
+
+
 @dataclass
 class Model:
     """One object model: ``points`` (N, 3) float32 metres, ``descriptors`` (N, 128) uint8; ``source``
     says how it was made (photos, camera, scale) when a builder knows more than the arrays show;
     ``normals`` (N, 3) float32, each point's outward surface normal where the builder knows it, zero where
-    it does not (the original's XML models, SfM): a point is seen only from the side its normal points to."""
+    it does not (the original's XML models, SfM): a point is seen only from the side its normal points to;
+    ``faces``, its flat printed sides where the builder has their images (the planar builder's card): what
+    tells a plane's two poses apart when its keypoints cannot (``detect.appearance``)."""
     name: str
     points: np.ndarray
     descriptors: np.ndarray
     bbox: np.ndarray = None  # (2, 3): min corner, max corner
     source: str = ""
     normals: np.ndarray = None
+    faces: list[Face] = field(default_factory=list)
 
     def __post_init__(self):
         self.points = np.ascontiguousarray(self.points, dtype=np.float32).reshape(-1, 3)
@@ -60,7 +109,8 @@ class Model:
 
     @property
     def nbytes(self) -> int:
-        return self.points.nbytes + self.descriptors.nbytes + self.bbox.nbytes + self.normals.nbytes
+        return (self.points.nbytes + self.descriptors.nbytes + self.bbox.nbytes + self.normals.nbytes
+                + sum(f.image.nbytes + f.to_model.nbytes for f in self.faces))
 
     @property
     def has_normals(self) -> bool:
@@ -145,7 +195,9 @@ def write_native_model(model: Model, directory: str | Path) -> Path:
         np.savez(f, format_version=np.int32(FORMAT_VERSION), name=np.array(model.name),
                  points=model.points, descriptors=model.descriptors, bbox=model.bbox,
                  **({"source": np.array(model.source)} if model.source else {}),
-                 **({"normals": model.normals} if model.has_normals else {}))
+                 **({"normals": model.normals} if model.has_normals else {}),
+                 **{f"face{i}_{part}": getattr(face, part) for i, face in enumerate(model.faces)
+                    for part in ("image", "to_model")})
     return path
 
 
@@ -159,6 +211,8 @@ def read_native_model(path: str | Path) -> Model:
             arrays = {k: data[k] for k in ("name", "points", "descriptors", "bbox")}
             source = str(data["source"]) if "source" in data.files else ""
             normals = data["normals"] if "normals" in data.files else None
+            faces = [(data[f"face{i}_image"], data[f"face{i}_to_model"])
+                     for i in range(sum(k.endswith("_image") and k.startswith("face") for k in data.files))]
     except ModelError:
         raise
     except KeyError as exc:
@@ -178,9 +232,22 @@ def read_native_model(path: str | Path) -> Model:
                                     or not np.all(np.isfinite(normals))):
             raise ValueError(f"normals must be finite numbers shaped like the points {points.shape}, got "
                              f"{normals.shape} {normals.dtype}")
-        return Model(str(arrays["name"]), arrays["points"], arrays["descriptors"], arrays["bbox"], source, normals)
+        faces = [read_face(i, image, to_model) for i, (image, to_model) in enumerate(faces)]
+        return Model(str(arrays["name"]), arrays["points"], arrays["descriptors"], arrays["bbox"], source, normals,
+                     faces)
     except ValueError as exc:
         raise ModelError(f"model file {path}: {exc}") from None
+
+
+def read_face(index: int, image: np.ndarray, to_model: np.ndarray) -> Face:
+    """Face ``index`` of a native file from its arrays; ValueError naming it when they are malformed."""
+    if image.dtype != np.uint8 or to_model.dtype.kind != "f":
+        raise ValueError(f"face {index} must be a uint8 image and a float mapping, got {image.dtype} and "
+                         f"{to_model.dtype}")
+    try:
+        return Face(image, to_model)
+    except ValueError as exc:
+        raise ValueError(f"face {index}: {exc}") from None
 
 
 def read_model(path: str | Path) -> Model:
@@ -262,13 +329,15 @@ def load_database(source: str | Path | list) -> tuple[ModelDatabase, list[str]]:
 
 def database_hash(db: ModelDatabase) -> str:
     """The content hash (32 hex digits of SHA-256) of a database: its models' names, points, descriptors,
-    boxes and (where a model has them) normals, in order. Every message of a graph names it, so that
+    boxes and (where a model has them) normals and faces, in order. Every message of a graph names it, so that
     indices into one database are never read against another."""
     h = hashlib.sha256(f"moped-db-v{FORMAT_VERSION}".encode())
     for m in db.models:
         for part in (m.name.encode(), m.points.astype("<f4").tobytes(), m.descriptors.tobytes(),
                      m.bbox.astype("<f4").tobytes(),
-                     *([m.normals.astype("<f4").tobytes()] if m.has_normals else [])):
+                     *([m.normals.astype("<f4").tobytes()] if m.has_normals else []),
+                     *[b for f in m.faces for b in (f.image.tobytes(), str(f.image.shape).encode(),
+                                                     f.to_model.astype("<f8").tobytes())]):
             h.update(len(part).to_bytes(8, "little"))
             h.update(part)
     return h.hexdigest()[:32]

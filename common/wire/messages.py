@@ -35,8 +35,8 @@ from common.detect.matching import Matches
 from common.detect.pipeline import Detection
 from common.detect.pose import Hypothesis
 
-SCHEMA_VERSION = 4  # 2: the steps' dataclasses nested as they are; Plan.sizes, Hypotheses.compute_ms gone;
-                    # 3: MatchesMsg.features; 4: Cluster.prior
+SCHEMA_VERSION = 5  # 2: the steps' dataclasses nested as they are; Plan.sizes, Hypotheses.compute_ms gone;
+                    # 3: MatchesMsg.features; 4: Cluster.prior; 5: Hypothesis.mirror
 _DTYPES = {"uint8", "int32", "int64", "float32", "float64"}
 
 

@@ -3,7 +3,7 @@
 | topic | carries | from -> to |
 |---|---|---|
 | ``input/frames`` | Frame (image bytes) | outside the graph (``moped replay``, a user's publisher) -> source |
-| ``frames/<id>`` | Frame, naming its matching process | source -> extraction process ``id`` (least outstanding) |
+| ``frames/<id>`` | Frame, naming its matching process | source -> extraction process ``id`` (least outstanding); filtering reads them all |
 | ``features/<id>`` | Features | extraction -> matching process ``id`` (the one the frame names) |
 | ``matches`` | Matches | matching -> clustering, merging, filtering |
 | ``plan/<pass>`` | Plan (cluster ids, sizes, assignment) | clustering (pass coarse) / merging (fine) -> merging / filtering |

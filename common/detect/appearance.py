@@ -1,0 +1,245 @@
+"""Step 7, before filtering: a plane's two poses told apart by its appearance.
+
+A small or distant plane shows little perspective, so its keypoints often fit both of the two poses a
+plane's image allows (IPPE's two solutions, T. Collins, A. Bartoli, IJCV 2014) about equally well
+(``pose.plane_ambiguity``); the fine pass then hands on both (``Hypothesis.mirror``). Where the model keeps
+the printed face of that plane (``Model.faces``), every pixel of the face can vote, not only its keypoints:
+the face is warped into the frame under each pose and each pose is refined on the pixels (direct
+alignment: S. Baker, I. Matthews, "Lucas-Kanade 20 years on", IJCV 2004; here Levenberg-Marquardt over the
+six pose parameters, with the face's gain and offset solved in closed form at every step). The differences
+in squared residual between the two fits, summed over 8 x 8 cells of the face, are the samples of a t test
+whose square is the statistic the keypoints' evidence is (twice a log-likelihood ratio). The better pose
+is kept when it reaches the same bound (``min_evidence``); neither is reported otherwise, or when the
+model has no face. Cells that do not look like the face (an occluder) take no part.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from common.detect.camera import Camera, pinhole_crop
+from common.detect.geometry import matrix_to_rvec, rvec_to_matrix
+from common.detect.pose import Hypothesis
+from common.models.database import Face, ModelDatabase
+
+TEMPLATE_MAX_SIDE = 128  # px: the face is compared at about its projected size, and never larger than this
+CELL = 8                 # template px: the side of the cells, the t test's samples and what an occluder covers
+
+
+def face_homography(K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, face: Face) -> np.ndarray:
+    """The homography (3, 3) taking face pixels (u, v, 1) to image pixels under the pose (rvec, tvec)."""
+    M = rvec_to_matrix(np.asarray(rvec, np.float64)) @ face.to_model
+    M[:, 2] += np.asarray(tvec, np.float64)
+    return K @ M
+
+
+def face_corners(face: Face, H: np.ndarray) -> np.ndarray:
+    """The face image's four outer corners (4, 2) in the image under ``H``."""
+    h, w = face.image.shape
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
+    return cv2.perspectiveTransform(corners.reshape(-1, 1, 2), H).reshape(-1, 2)
+
+
+def face_template(face: Face, projected_area: float) -> tuple[np.ndarray, np.ndarray]:
+    """The face image halved (``cv2.pyrDown``) until it has at most twice its projected size a side (one
+    to four template pixels to an image pixel) and ``TEMPLATE_MAX_SIDE`` px: (template float32, S), S (3, 3)
+    taking template pixels to face pixels."""
+    template, level = face.image.astype(np.float32), 0
+    while min(template.shape) >= 16 and (template.size / 4 >= projected_area
+                                         or max(template.shape) > TEMPLATE_MAX_SIDE):
+        template, level = cv2.pyrDown(template), level + 1
+    return template, np.diag([2.0 ** level, 2.0 ** level, 1.0])  # pyrDown centres pixel i on pixel 2i
+
+
+class FaceAlignment:
+    """A face compared with the frame under a pose: the template, the pinhole view of the frame around the
+    face (``camera.pinhole_crop``) with its gradients, and the template pixels compared (``pixels``, at
+    first those every given pose shows inside the frame) with their model points."""
+
+    def __init__(self, gray: np.ndarray, face: Face, camera: Camera, poses: list[np.ndarray], margin: int = 8):
+        self.face, self.K = face, camera.K
+        homographies = [face_homography(self.K, p[:3], p[3:], face) for p in poses]
+        corners = np.concatenate([face_corners(face, H) for H in homographies])
+        area = float(abs(cv2.contourArea(face_corners(face, homographies[0]).astype(np.float32))))
+        self.template, S = face_template(face, max(area, 1.0))
+        x0, y0 = np.maximum(np.floor(corners.min(0)).astype(int) - margin, 0)
+        x1, y1 = np.minimum(np.ceil(corners.max(0)).astype(int) + margin, [gray.shape[1], gray.shape[0]])
+        self.origin = np.array([x0, y0], np.float64)
+        self.crop, held = np.zeros((1, 1), np.float32), np.zeros((1, 1), np.uint8)
+        if x1 > x0 and y1 > y0:
+            crop, held = pinhole_crop(camera, gray, int(x0), int(y0), int(x1), int(y1))
+            self.crop = crop.astype(np.float32)
+        self.gradient = tuple(cv2.Sobel(self.crop, cv2.CV_32F, dx, 1 - dx, ksize=3) / 8 for dx in (1, 0))
+        shift = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
+        inside = np.ones(self.template.shape, bool)
+        for H in homographies:  # template pixels that H takes at least 2 px inside the crop's image pixels
+            seen = cv2.warpPerspective(held, shift @ H @ S, self.template.shape[::-1],
+                                       flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
+            inside &= cv2.erode(seen, np.ones((3, 3), np.uint8), iterations=2) > 0
+        self.to_model = face.to_model @ S
+        self.keep(inside)
+
+    def keep(self, pixels: np.ndarray) -> None:
+        """Compare the template pixels ``pixels`` (a mask of the template) from now on."""
+        self.pixels = pixels
+        v, u = np.nonzero(pixels)
+        self.points = (self.to_model @ np.stack([u, v, np.ones_like(u)]).astype(np.float64)).T
+        self.t = self.template[pixels].astype(np.float64)
+        cells_x = -(-self.template.shape[1] // CELL)
+        self.cell = (v // CELL) * cells_x + u // CELL
+        self.cells = int(self.cell.max()) + 1 if len(self.cell) else 0
+        self.n = np.bincount(self.cell, None, self.cells)
+        self.basis = np.stack([(self.t - self.t.mean()) / (self.t.std() + 1e-9), np.ones_like(self.t)], 1)
+        self.basis_pinv = np.linalg.pinv(self.basis)
+
+    def fit_out(self, y: np.ndarray) -> np.ndarray:
+        """``y`` (N,) or (N, k) less its least-squares fit by the template's gain and offset."""
+        return y - self.basis @ (self.basis_pinv @ y)
+
+    def unoccluded(self, pose: np.ndarray, min_correlation: float = 0.5) -> np.ndarray:
+        """The compared pixels (a template mask) that the face explains under ``pose``: those of the cells
+        whose pixels correlate with the face's by at least ``min_correlation`` (a covered cell, flat or
+        another texture, hardly correlates), less the pixels more than three robust sigmas off the face's
+        gain (the median of those cells' own) and offset (the median remainder)."""
+        R, t = rvec_to_matrix(np.asarray(pose[:3], np.float64)), np.asarray(pose[3:], np.float64)
+        X = self.points @ R.T + t
+        seen = self._sample(self.crop, self._crop_xy(X, 1.0 / X[:, 2]))
+
+        def cells(w):
+            return np.bincount(self.cell, w, self.cells)
+
+        n = np.maximum(self.n, 1)
+        tc, sc = self.t - (cells(self.t) / n)[self.cell], seen - (cells(seen) / n)[self.cell]
+        tt, ss, ts = cells(tc * tc), cells(sc * sc), cells(tc * sc)
+        face = ts / np.sqrt(tt * ss + 1e-12) >= min_correlation
+        if not face.any():
+            return np.zeros_like(self.pixels)
+        gain = float(np.median(ts[face] / tt[face]))
+        rest = seen - gain * self.t
+        r = rest - np.median(rest[face[self.cell]])
+        sigma = 1.4826 * float(np.median(np.abs(r[face[self.cell]])))
+        out = self.pixels.copy()
+        out[self.pixels] = face[self.cell] & (np.abs(r) <= 3.0 * max(sigma, 1e-6))
+        return out
+
+    def _crop_xy(self, X: np.ndarray, iz: np.ndarray) -> np.ndarray:
+        """Crop coordinates (N, 2) of camera-frame points ``X`` (N, 3), ``iz`` their inverse depths."""
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        return np.stack([fx * X[:, 0] * iz + cx, fy * X[:, 1] * iz + cy], 1) - self.origin
+
+    def _sample(self, image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        m = xy.astype(np.float32).reshape(-1, 1, 2)
+        return cv2.remap(image, m[..., 0], m[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).reshape(-1).astype(np.float64)
+
+    def linearize(self, R: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """Under the pose (R, t): the residuals (the crop's intensities at the pixels' projections less the
+        template's best gain and offset fit to them), their sum of squares, and their Jacobian (N, 6) with
+        respect to a rotation turn applied on the left and a translation step (the fit projected out)."""
+        Y = self.points @ R.T
+        X = Y + t
+        iz = 1.0 / X[:, 2]
+        fx, fy = self.K[0, 0], self.K[1, 1]
+        xy = self._crop_xy(X, iz)
+        seen = self._sample(self.crop, xy)
+        gx, gy = (self._sample(g, xy) for g in self.gradient)
+        zero = np.zeros_like(iz)
+        # d X / d(turn w) = w x Y: rows of each coordinate's derivative
+        dX = [np.stack([zero, Y[:, 2], -Y[:, 1]], 1), np.stack([-Y[:, 2], zero, Y[:, 0]], 1),
+              np.stack([Y[:, 1], -Y[:, 0], zero], 1)]
+        du_dX = (fx * iz, -fx * X[:, 0] * iz ** 2)
+        dv_dX = (fy * iz, -fy * X[:, 1] * iz ** 2)
+        du = np.hstack([du_dX[0][:, None] * dX[0] + du_dX[1][:, None] * dX[2],
+                        np.stack([du_dX[0], zero, du_dX[1]], 1)])
+        dv = np.hstack([dv_dX[0][:, None] * dX[1] + dv_dX[1][:, None] * dX[2],
+                        np.stack([zero, dv_dX[0], dv_dX[1]], 1)])
+        J = gx[:, None] * du + gy[:, None] * dv
+        r, J = self.fit_out(seen), self.fit_out(J)
+        return float(r @ r), r, J
+
+    def refine(self, pose: np.ndarray, iterations: int = 30) -> tuple[float, np.ndarray, np.ndarray]:
+        """``pose`` (6,: rvec, tvec) refined on the pixels by Levenberg-Marquardt: (sum of squared
+        residuals, pose, residuals)."""
+        R, t = rvec_to_matrix(np.asarray(pose[:3], np.float64)), np.asarray(pose[3:], np.float64).copy()
+        cost, r, J = self.linearize(R, t)
+        damping = 1e-3
+        for _ in range(iterations):
+            A = J.T @ J
+            step = np.linalg.solve(A + damping * np.diag(np.diag(A) + 1e-12), -J.T @ r)
+            R2, t2 = rvec_to_matrix(step[:3]) @ R, t + step[3:]
+            trial = self.linearize(R2, t2)
+            if trial[0] < cost:
+                done = cost - trial[0] < 1e-4 * cost
+                R, t, (cost, r, J), damping = R2, t2, trial, damping * 0.3
+                if done:
+                    break
+            else:
+                damping *= 10.0
+                if damping > 1e6:
+                    break
+        return cost, np.concatenate([matrix_to_rvec(R), t]), r
+
+
+def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.ndarray, other: np.ndarray,
+                        min_cells: int = 8) -> float:
+    """How much better ``pose`` than ``other`` (each (6,): rvec, tvec) explains the face's pixels, each
+    refined on them first: the squared t statistic of the cells' differences in squared residual (signed:
+    positive when ``pose`` fits better), which is twice the log-likelihood ratio of the two for a Gaussian
+    mean; 0 with fewer than ``min_cells`` cells seen under both.
+
+    The cells are the independent samples, so the test needs no noise model (blur, JPEG and resampling
+    correlate neighbouring pixels' errors, and the face's print never matches the image exactly). Cells
+    that do not look like the face under both poses (``FaceAlignment.unoccluded``: an occluder) are left
+    out first; after the first fits, so are pixels the better fit leaves more than three robust sigmas off
+    (a highlight), and both poses are refined again without them."""
+    alignment = FaceAlignment(gray, face, camera, [pose, other])
+    alignment.keep(alignment.unoccluded(pose) & alignment.unoccluded(other))
+    starts = [pose, other]
+    for robust in (False, True):
+        if int(np.count_nonzero(alignment.n)) < min_cells:
+            return 0.0
+        fits = [alignment.refine(p) for p in starts]
+        starts = [f[1] for f in fits]
+        best = min(fits, key=lambda f: f[0])
+        if not robust:
+            sigma = 1.4826 * float(np.median(np.abs(best[2] - np.median(best[2]))))
+            outliers = np.zeros(alignment.pixels.shape, bool)
+            outliers[alignment.pixels] = np.abs(best[2]) > 3.0 * max(sigma, 1e-6)
+            alignment.keep(alignment.pixels & ~outliers)
+    cells = alignment.n > 0
+    delta = np.bincount(alignment.cell, fits[1][2] ** 2 - fits[0][2] ** 2, alignment.cells)[cells]
+    if len(delta) < min_cells:
+        return 0.0
+    t = delta.mean() / (delta.std(ddof=1) / np.sqrt(len(delta)) + 1e-12)
+    return float(np.sign(t) * t * t)
+
+
+def plane_face(db: ModelDatabase, h: Hypothesis, points: np.ndarray) -> Face | None:
+    """The face of model ``h.model`` on whose plane every point of the consensus ``points`` (N, 3) lies
+    (within 1% of the model's size), if it has one."""
+    model = db.models[h.model]
+    tolerance = 0.01 * float(np.linalg.norm(model.bbox[1] - model.bbox[0]))
+    return next((f for f in model.faces if f.contains(points, tolerance)), None)
+
+
+def resolve_plane_poses(hypotheses: list[Hypothesis], db: ModelDatabase, points: np.ndarray,
+                        gray: np.ndarray | None, camera: Camera, min_evidence: float) -> list[Hypothesis]:
+    """The hypotheses, each two-fold ambiguous one (``mirror`` set) replaced by whichever of its two
+    poses its face's appearance supports by at least ``min_evidence`` (``appearance_evidence``), or left
+    out when it has no face, no image is given, or neither pose is that much better. ``points`` are the
+    frame's matches' model points (``Matches.xyz``), ``gray`` the frame as it comes from ``camera``."""
+    out = []
+    for h in hypotheses:
+        if len(h.mirror) == 0:
+            out.append(h)
+            continue
+        face = plane_face(db, h, points[h.support]) if gray is not None else None
+        if face is None:
+            continue
+        pose = np.concatenate([h.rvec, h.tvec]).astype(np.float64)
+        evidence = appearance_evidence(gray, face, camera, pose, h.mirror)
+        if evidence >= min_evidence:
+            out.append(Hypothesis(h.model, h.rvec, h.tvec, h.support, h.score))
+        elif evidence <= -min_evidence:
+            out.append(Hypothesis(h.model, h.mirror[:3].copy(), h.mirror[3:].copy(), h.support, h.score))
+    return out

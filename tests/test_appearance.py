@@ -1,0 +1,110 @@
+"""A plane's two poses told apart by its face (``common.detect.appearance``), on rendered cards with exact
+ground truth: the truth against the mirror pose IPPE gives for the card's own projected points."""
+import cv2
+import numpy as np
+import pytest
+
+from bench.scenes import Card, Nuisance, card_face, render
+from common.detect.appearance import appearance_evidence, resolve_plane_poses
+from common.detect.camera import Camera, pinhole_crop
+from common.detect.config import DetectorConfig
+from common.detect.geometry import project_points, rotation_angle_deg, rvec_to_matrix
+from common.detect.pose import Hypothesis, refine_pose
+from common.models.builders import build_planar_model
+from common.models.database import Model, ModelDatabase
+
+CAMERA = Camera(1000.0, 1000.0, 640.0, 360.0, width=1280, height=720)
+WIDTH = 0.1
+MIN_EVIDENCE = DetectorConfig().fine.min_evidence
+
+
+def card_pose(tilt_deg: float, px: float) -> tuple[np.ndarray, np.ndarray]:
+    """A card ``px`` wide in the image, turned ``tilt_deg`` about an axis across the line of sight."""
+    z = CAMERA.fx * WIDTH / px
+    axis = np.array([np.cos(0.6), np.sin(0.6), 0.0])
+    return np.radians(tilt_deg) * axis, np.array([0.03, -0.02, z])
+
+
+def mirror_of(model: Model, rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    """The other IPPE solution for the card's points projected exactly under (rvec, tvec), refined."""
+    uv, _ = project_points(CAMERA.K, rvec, tvec, model.points)
+    xyz = model.points.astype(np.float64)
+    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(xyz, uv.astype(np.float64), CAMERA.K, None, flags=cv2.SOLVEPNP_IPPE)
+    far = max(range(n), key=lambda i: rotation_angle_deg(rvec_to_matrix(rvec), rvec_to_matrix(rvecs[i].ravel())))
+    r, t = refine_pose(xyz, uv.astype(np.float64), CAMERA.K, rvecs[far].ravel(), tvecs[far].ravel(), 200)
+    return np.concatenate([r, t])
+
+
+@pytest.fixture(scope="module")
+def card():
+    face = card_face(7)
+    return face, build_planar_model(face, WIDTH, "card")
+
+
+def scene(face, rvec, tvec, occluders=0, seed=3):
+    return render([Card(7, WIDTH, rvec, tvec, "card", 1.1, 5.0, face)], CAMERA, seed,
+                  Nuisance(light=0.15, blur=0.8, noise=2.5, jpeg=85, occluders=occluders)).image
+
+
+def test_a_70px_cards_face_tells_its_pose_from_the_mirror_its_keypoints_cannot(card):
+    face, model = card
+    rvec, tvec = card_pose(35.0, 70.0)
+    mirror = mirror_of(model, rvec, tvec)
+    assert rotation_angle_deg(rvec_to_matrix(rvec), rvec_to_matrix(mirror[:3])) > 20  # a real alternative
+    uv_true, _ = project_points(CAMERA.K, rvec, tvec, model.points)
+    uv_mirror, _ = project_points(CAMERA.K, mirror[:3], mirror[3:], model.points)
+    assert np.sqrt(np.mean(np.sum((uv_true - uv_mirror) ** 2, axis=1))) < 1.0  # under a pixel: SIFT's noise
+    gray = cv2.cvtColor(scene(face, rvec, tvec), cv2.COLOR_BGR2GRAY)
+    truth = np.concatenate([rvec, tvec])
+    evidence = appearance_evidence(gray, model.faces[0], CAMERA, truth, mirror)
+    assert evidence >= MIN_EVIDENCE
+    assert appearance_evidence(gray, model.faces[0], CAMERA, mirror, truth) == pytest.approx(-evidence)
+
+
+def test_resolve_plane_poses_keeps_the_pose_the_face_supports_and_drops_the_plane_without_face_or_image(card):
+    face, model = card
+    rvec, tvec = card_pose(40.0, 75.0)
+    mirror = mirror_of(model, rvec, tvec)
+    gray = cv2.cvtColor(scene(face, rvec, tvec, seed=5), cv2.COLOR_BGR2GRAY)
+    support = np.arange(len(model.points))
+    wrong_first = Hypothesis(0, mirror[:3], mirror[3:], support, 3.0, mirror=np.concatenate([rvec, tvec]))
+    plain = Hypothesis(0, rvec, tvec, support, 2.0)
+    db = ModelDatabase([model])
+    resolved = resolve_plane_poses([wrong_first, plain], db, model.points, gray, CAMERA, MIN_EVIDENCE)
+    assert [h.score for h in resolved] == [3.0, 2.0]
+    assert np.allclose(resolved[0].rvec, rvec) and np.allclose(resolved[0].tvec, tvec)
+    assert len(resolved[0].mirror) == 0 and resolved[1] is plain
+    faceless = ModelDatabase([Model("card", model.points, model.descriptors, model.bbox, normals=model.normals)])
+    assert resolve_plane_poses([wrong_first, plain], faceless, model.points, gray, CAMERA, MIN_EVIDENCE) == [plain]
+    assert resolve_plane_poses([wrong_first], db, model.points, None, CAMERA, MIN_EVIDENCE) == []
+
+
+@pytest.mark.parametrize("cover", ["flat", "textured"])
+def test_a_card_a_third_covered_is_still_decided_for_its_true_pose(card, cover):
+    """A flat or a textured occluder over the card's right third: its cells do not correlate with the face
+    and do not vote; the rest decides."""
+    face, model = card
+    rvec, tvec = card_pose(45.0, 80.0)
+    mirror = mirror_of(model, rvec, tvec)
+    image = scene(face, rvec, tvec, seed=11)
+    corners, _ = project_points(CAMERA.K, rvec, tvec, model.bbox_corners())
+    x0, y0 = corners.min(0).astype(int)
+    x1, y1 = corners.max(0).astype(int)
+    block = image[y0 - 2:y1 + 3, x1 - (x1 - x0) // 3:x1 + 3]
+    rng = np.random.default_rng(0)
+    block[:] = (90 if cover == "flat" else
+                cv2.GaussianBlur(rng.integers(0, 255, block.shape, dtype=np.uint8), (0, 0), 1.5))
+    gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    assert appearance_evidence(gray, model.faces[0], CAMERA, np.concatenate([rvec, tvec]), mirror) >= MIN_EVIDENCE
+
+
+def test_pinhole_crop_of_a_distorted_image_equals_opencvs_undistortion():
+    camera = Camera(600.0, 600.0, 320.0, 240.0, dist=(-0.25, 0.08, 0.001, -0.0005), width=640, height=480)
+    rng = np.random.default_rng(2)
+    image = cv2.GaussianBlur(rng.integers(0, 255, (480, 640), dtype=np.uint8), (0, 0), 3.0)
+    undistorted = cv2.undistort(image, camera.raw_K, camera.dist_coeffs, newCameraMatrix=camera.K)
+    crop, held = pinhole_crop(camera, image, 200, 150, 420, 330)
+    assert held.all()
+    assert np.mean(np.abs(crop.astype(float) - undistorted[150:330, 200:420])) < 0.5
+    plain = Camera(600.0, 600.0, 320.0, 240.0, width=640, height=480)
+    assert np.array_equal(pinhole_crop(plain, image, 10, 20, 30, 50)[0], image[20:50, 10:30])
