@@ -12,7 +12,7 @@ from common.detect.pipeline import final_objects
 from stages.extraction import frame_image
 from stages.node import Node, NodeSpec, PassCollector, log, stage_main
 
-FRAMES_KEPT = 64  # more than the frames a source keeps in flight (its queue_size)
+FRAMES_KEPT = 16  # four times the frames the source keeps in flight by default (its queue_size, 4)
 
 
 def run(spec: NodeSpec) -> None:

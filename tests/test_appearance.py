@@ -98,6 +98,16 @@ def test_a_card_a_third_covered_is_still_decided_for_its_true_pose(card, cover):
     assert appearance_evidence(gray, model.faces[0], CAMERA, np.concatenate([rvec, tvec]), mirror) >= MIN_EVIDENCE
 
 
+def test_another_cards_face_decides_neither_pose(card):
+    """The poses of card 7 judged with card 8's face: hardly a cell looks like it, so nothing is decided."""
+    face, model = card
+    other = build_planar_model(card_face(8), WIDTH, "other")
+    rvec, tvec = card_pose(35.0, 70.0)
+    gray = cv2.cvtColor(scene(face, rvec, tvec), cv2.COLOR_BGR2GRAY)
+    assert appearance_evidence(gray, other.faces[0], CAMERA, np.concatenate([rvec, tvec]),
+                               mirror_of(model, rvec, tvec)) == 0.0
+
+
 def test_pinhole_crop_of_a_distorted_image_equals_opencvs_undistortion():
     camera = Camera(600.0, 600.0, 320.0, 240.0, dist=(-0.25, 0.08, 0.001, -0.0005), width=640, height=480)
     rng = np.random.default_rng(2)

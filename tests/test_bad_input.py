@@ -73,7 +73,7 @@ def graph_topics() -> dict[str, list[str]]:
     flow = yaml.safe_load(DEFAULT_DATAFLOW.read_text())
     replicas = {n["id"]: n.get("replicas", 1) for n in flow["nodes"]}
     workers = {p: [p if replicas[p] == 1 else f"{p}.{r}" for r in range(replicas[p])] for p in ("coarse", "fine")}
-    readers = {TOPICS.ingress: ["source"], TOPICS.frames("extraction"): ["extraction"],
+    readers = {TOPICS.ingress: ["source"], TOPICS.frames("extraction"): ["extraction", "filtering"],
                TOPICS.features("matching"): ["matching"],
                TOPICS.matches: ["clustering", "merging", "filtering"],
                TOPICS.plan("coarse"): ["merging"], TOPICS.plan("fine"): ["filtering"],

@@ -185,7 +185,8 @@ def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.n
     """How much better ``pose`` than ``other`` (each (6,): rvec, tvec) explains the face's pixels, each
     refined on them first: the squared t statistic of the cells' differences in squared residual (signed:
     positive when ``pose`` fits better), which is twice the log-likelihood ratio of the two for a Gaussian
-    mean; 0 with fewer than ``min_cells`` cells seen under both.
+    mean; 0 with fewer than ``min_cells`` cells seen under both, or when under half of the cells seen look
+    like the face: then it is not this face that is seen (a look-alike, another card), or too little of it.
 
     The cells are the independent samples, so the test needs no noise model (blur, JPEG and resampling
     correlate neighbouring pixels' errors, and the face's print never matches the image exactly). Cells
@@ -193,7 +194,10 @@ def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.n
     out first; after the first fits, so are pixels the better fit leaves more than three robust sigmas off
     (a highlight), and both poses are refined again without them."""
     alignment = FaceAlignment(gray, face, camera, [pose, other])
+    seen = int(np.count_nonzero(alignment.n))
     alignment.keep(alignment.unoccluded(pose) & alignment.unoccluded(other))
+    if 2 * int(np.count_nonzero(alignment.n)) < seen:
+        return 0.0
     starts = [pose, other]
     for robust in (False, True):
         if int(np.count_nonzero(alignment.n)) < min_cells:
