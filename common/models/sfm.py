@@ -241,7 +241,10 @@ def match_photos(db_path: Path, options: SfmOptions, progress: Callable[[str], N
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.max_num_trials = options.verification_trials
     verification.ransac.random_seed = options.seed
-    pycolmap.match_exhaustive(db_path, verification_options=verification)
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = 1  # as mapping: a thread pool's schedule is the one input two runs do not share
+    # (a rebuild under CI's load once gave 3115 points, not 3111); 1.2 s more for 30 photos
+    pycolmap.match_exhaustive(db_path, matching_options=matching, verification_options=verification)
     with pycolmap.Database.open(db_path) as db:
         pairs = db.num_verified_image_pairs()
     progress(f"{pairs} pairs matched")
