@@ -3,28 +3,9 @@ source sends it frames while its token is live) and sends the features to the ma
 names. Launched with the graph (``replicas``) or attached at run time (``moped worker --stage extraction``)."""
 import time
 
-from common.detect.features import ImageError, check_pixels, decode_image, extract_features, to_gray
-from common.wire.messages import FeaturesMsg, Frame, FrameDropped, stamp
+from common.detect.features import ImageError, extract_features, to_gray
+from common.wire.messages import FeaturesMsg, Frame, FrameDropped, frame_image, stamp
 from stages.node import Node, NodeSpec, log, stage_main
-
-import numpy as np
-
-
-def frame_image(frame: Frame, max_pixels: int) -> np.ndarray:
-    """The decoded pixels of a Frame message; ImageError for one that is unusable or over ``max_pixels``."""
-    if frame.encoding == "raw":
-        shape = frame.shape
-        if len(shape) not in (2, 3) or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0
-                                                for s in shape):
-            raise ImageError(f"{frame.name}: raw image shape {shape} is not (height, width[, channels]) "
-                             f"of positive integers")
-        check_pixels(shape[1], shape[0], frame.name, max_pixels)
-        if frame.dtype != "uint8":
-            raise ImageError(f"{frame.name}: raw pixels of {frame.dtype}, expected uint8")
-        if len(frame.data) != int(np.prod(shape, dtype=np.int64)):
-            raise ImageError(f"{frame.name}: {len(frame.data)} bytes of raw pixels do not fill shape {shape}")
-        return np.frombuffer(frame.data, dtype=np.uint8).reshape(shape)
-    return decode_image(frame.data, frame.name, max_pixels)
 
 
 def run(spec: NodeSpec) -> None:

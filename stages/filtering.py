@@ -7,9 +7,8 @@ import collections
 import time
 
 from common.detect.features import ImageError, to_gray
-from common.wire.messages import Detections, Frame, stamp
+from common.wire.messages import Detections, Frame, frame_image, stamp
 from common.detect.pipeline import final_objects
-from stages.extraction import frame_image
 from stages.node import Node, NodeSpec, PassCollector, log, stage_main
 
 FRAMES_KEPT = 16  # four times the frames the source keeps in flight by default (its queue_size, 4)

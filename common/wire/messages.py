@@ -30,7 +30,7 @@ import numpy as np
 
 from common.detect.clustering import Cluster
 from common.detect.config import MAX_MESSAGE_BYTES
-from common.detect.features import Features
+from common.detect.features import Features, ImageError, check_pixels, decode_image
 from common.detect.matching import Matches
 from common.detect.pipeline import Detection
 from common.detect.pose import Hypothesis
@@ -62,6 +62,23 @@ class Frame:
     dtype: str = "uint8"
     stamps: dict = field(default_factory=dict)
     matcher: str = ""
+
+
+def frame_image(frame: Frame, max_pixels: int) -> np.ndarray:
+    """The decoded pixels of a Frame message; ImageError for one that is unusable or over ``max_pixels``."""
+    if frame.encoding == "raw":
+        shape = frame.shape
+        if len(shape) not in (2, 3) or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0
+                                                for s in shape):
+            raise ImageError(f"{frame.name}: raw image shape {shape} is not (height, width[, channels]) "
+                             f"of positive integers")
+        check_pixels(shape[1], shape[0], frame.name, max_pixels)
+        if frame.dtype != "uint8":
+            raise ImageError(f"{frame.name}: raw pixels of {frame.dtype}, expected uint8")
+        if len(frame.data) != int(np.prod(shape, dtype=np.int64)):
+            raise ImageError(f"{frame.name}: {len(frame.data)} bytes of raw pixels do not fill shape {shape}")
+        return np.frombuffer(frame.data, dtype=np.uint8).reshape(shape)
+    return decode_image(frame.data, frame.name, max_pixels)
 
 
 @dataclass
