@@ -242,8 +242,8 @@ def match_photos(db_path: Path, options: SfmOptions, progress: Callable[[str], N
     verification.ransac.max_num_trials = options.verification_trials
     verification.ransac.random_seed = options.seed
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = 1  # as mapping: a thread pool's schedule is the one input two runs do not share
-    # (a rebuild under CI's load once gave 3115 points, not 3111); 1.2 s more for 30 photos
+    matching.num_threads = 1  # as mapping: the matcher's thread pool was the one part left threaded, and a
+    # rebuild under CI's load once gave 3115 points, not 3111 (not reproduced since); 1.2 s more for 30 photos
     pycolmap.match_exhaustive(db_path, matching_options=matching, verification_options=verification)
     with pycolmap.Database.open(db_path) as db:
         pairs = db.num_verified_image_pairs()
