@@ -9,13 +9,15 @@ from common.detect.appearance import appearance_evidence, resolve_plane_poses
 from common.detect.camera import Camera, pinhole_crop
 from common.detect.config import DetectorConfig
 from common.detect.geometry import project_points, rotation_angle_deg, rvec_to_matrix
-from common.detect.pose import Hypothesis, refine_pose
+from common.detect.matching import Matches
+from common.detect.pose import Hypothesis, keypoint_evidence, plane_mirror, refine_pose
 from common.models.builders import build_planar_model
 from common.models.database import Model, ModelDatabase
 
 CAMERA = Camera(1000.0, 1000.0, 640.0, 360.0, width=1280, height=720)
 WIDTH = 0.1
-MIN_EVIDENCE = DetectorConfig().fine.min_evidence
+FINE = DetectorConfig().fine
+MIN_EVIDENCE = FINE.min_evidence
 
 
 def card_pose(tilt_deg: float, px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -33,6 +35,14 @@ def mirror_of(model: Model, rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     far = max(range(n), key=lambda i: rotation_angle_deg(rvec_to_matrix(rvec), rvec_to_matrix(rvecs[i].ravel())))
     r, t = refine_pose(xyz, uv.astype(np.float64), CAMERA.K, rvecs[far].ravel(), tvecs[far].ravel(), 200)
     return np.concatenate([r, t])
+
+
+def card_matches(model: Model, rvec: np.ndarray, tvec: np.ndarray, noise_px: float = 0.3) -> Matches:
+    """Every model point matched at its projection under (rvec, tvec), with Gaussian noise."""
+    uv, _ = project_points(CAMERA.K, rvec, tvec, model.points)
+    uv += np.random.default_rng(0).normal(0.0, noise_px, uv.shape)
+    n = len(model.points)
+    return Matches(np.arange(n), np.arange(n), np.zeros(n, np.int32), uv.astype(np.float32), model.points)
 
 
 @pytest.fixture(scope="module")
@@ -70,13 +80,14 @@ def test_resolve_plane_poses_keeps_the_pose_the_face_supports_and_drops_the_plan
     wrong_first = Hypothesis(0, mirror[:3], mirror[3:], support, 3.0, mirror=np.concatenate([rvec, tvec]))
     plain = Hypothesis(0, rvec, tvec, support, 2.0)
     db = ModelDatabase([model])
-    resolved = resolve_plane_poses([wrong_first, plain], db, model.points, gray, CAMERA, MIN_EVIDENCE)
+    matches = card_matches(model, rvec, tvec)
+    resolved = resolve_plane_poses([wrong_first, plain], db, matches, gray, CAMERA, FINE)
     assert [h.score for h in resolved] == [3.0, 2.0]
     assert np.allclose(resolved[0].rvec, rvec) and np.allclose(resolved[0].tvec, tvec)
     assert len(resolved[0].mirror) == 0 and resolved[1] is plain
     faceless = ModelDatabase([Model("card", model.points, model.descriptors, model.bbox, normals=model.normals)])
-    assert resolve_plane_poses([wrong_first, plain], faceless, model.points, gray, CAMERA, MIN_EVIDENCE) == [plain]
-    assert resolve_plane_poses([wrong_first], db, model.points, None, CAMERA, MIN_EVIDENCE) == []
+    assert resolve_plane_poses([wrong_first, plain], faceless, matches, gray, CAMERA, FINE) == [plain]
+    assert resolve_plane_poses([wrong_first], db, matches, None, CAMERA, FINE) == []
 
 
 @pytest.mark.parametrize("cover", ["flat", "textured"])
@@ -118,3 +129,15 @@ def test_pinhole_crop_of_a_distorted_image_equals_opencvs_undistortion():
     assert np.mean(np.abs(crop.astype(float) - undistorted[150:330, 200:420])) < 0.5
     plain = Camera(600.0, 600.0, 320.0, 240.0, width=640, height=480)
     assert np.array_equal(pinhole_crop(plain, image, 10, 20, 30, 50)[0], image[20:50, 10:30])
+
+
+def test_keypoint_evidence_of_the_ippe_mirror_is_plane_ambiguitys_evidence(card):
+    """The evidence resolve_plane_poses adds to the face's is the fine pass's, for the same two poses."""
+    _, model = card
+    rvec, tvec = card_pose(35.0, 70.0)
+    matches = card_matches(model, rvec, tvec, noise_px=0.5)
+    xyz, xy = matches.xyz.astype(np.float64), matches.xy.astype(np.float64)
+    rvec, tvec = refine_pose(xyz, xy, CAMERA.K, rvec, tvec, 200)
+    evidence, _, mirror = plane_mirror(xyz, xy, CAMERA.K, rvec, tvec, FINE)
+    assert mirror is not None and 0 < evidence < float("inf")
+    assert keypoint_evidence(xyz, xy, CAMERA.K, np.concatenate([rvec, tvec]), mirror, FINE) == evidence

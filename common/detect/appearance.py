@@ -19,7 +19,9 @@ import numpy as np
 
 from common.detect.camera import Camera, pinhole_crop
 from common.detect.geometry import matrix_to_rvec, rvec_to_matrix
-from common.detect.pose import Hypothesis
+from common.detect.config import RansacConfig
+from common.detect.matching import Matches
+from common.detect.pose import Hypothesis, keypoint_evidence
 from common.models.database import Face, ModelDatabase
 
 TEMPLATE_MAX_SIDE = 128  # px: the face is compared at about its projected size, and never larger than this
@@ -226,24 +228,29 @@ def plane_face(db: ModelDatabase, h: Hypothesis, points: np.ndarray) -> Face | N
     return next((f for f in model.faces if f.contains(points, tolerance)), None)
 
 
-def resolve_plane_poses(hypotheses: list[Hypothesis], db: ModelDatabase, points: np.ndarray,
-                        gray: np.ndarray | None, camera: Camera, min_evidence: float) -> list[Hypothesis]:
+def resolve_plane_poses(hypotheses: list[Hypothesis], db: ModelDatabase, matches: Matches,
+                        gray: np.ndarray | None, camera: Camera, config: RansacConfig) -> list[Hypothesis]:
     """The hypotheses, each two-fold ambiguous one (``mirror`` set) replaced by whichever of its two
-    poses its face's appearance supports by at least ``min_evidence`` (``appearance_evidence``), or left
-    out when it has no face, no image is given, or neither pose is that much better. ``points`` are the
-    frame's matches' model points (``Matches.xyz``), ``gray`` the frame as it comes from ``camera``."""
+    poses the evidence of its keypoints (``pose.keypoint_evidence``) and of its face's appearance
+    (``appearance_evidence``) together support by at least ``config.min_evidence``: two log-likelihood
+    ratios of nearly independent measurements, so they add. Left out when it has no face, no image is
+    given, or neither pose is that much better. ``gray`` is the frame as it comes from ``camera``."""
     out = []
     for h in hypotheses:
         if len(h.mirror) == 0:
             out.append(h)
             continue
-        face = plane_face(db, h, points[h.support]) if gray is not None else None
+        face = plane_face(db, h, matches.xyz[h.support]) if gray is not None else None
         if face is None:
             continue
         pose = np.concatenate([h.rvec, h.tvec]).astype(np.float64)
         evidence = appearance_evidence(gray, face, camera, pose, h.mirror)
-        if evidence >= min_evidence:
+        if evidence != 0.0:  # the face is seen: its keypoints' evidence joins it
+            evidence += keypoint_evidence(matches.xyz[h.support].astype(np.float64),
+                                          matches.xy[h.support].astype(np.float64), camera.K, pose, h.mirror,
+                                          config)
+        if evidence >= config.min_evidence:
             out.append(Hypothesis(h.model, h.rvec, h.tvec, h.support, h.score))
-        elif evidence <= -min_evidence:
+        elif evidence <= -config.min_evidence:
             out.append(Hypothesis(h.model, h.mirror[:3].copy(), h.mirror[3:].copy(), h.support, h.score))
     return out

@@ -98,7 +98,7 @@ def final_objects(db: ModelDatabase, features: Features, matches: Matches, fine:
     ``gray``; None drops every two-fold ambiguous plane), ``filter_poses``, then ``verify_poses``, as
     detections (the in-process pipeline and the filtering stage both end a frame here)."""
     K = camera.K
-    fine = resolve_plane_poses(fine, db, matches.xyz, gray, camera, config.fine.min_evidence)
+    fine = resolve_plane_poses(fine, db, matches, gray, camera, config.fine)
     final = filter_poses(matches, fine, K, config.filter, corners)
     verified, final = verify_poses(features, db, matches, final, K, config.fine, config.verification,
                                    config.matching.same_point_m)

@@ -179,10 +179,6 @@ def plane_mirror(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarra
         n, rvecs, tvecs, _ = cv2.solvePnPGeneric(xyz, xy, K, None, flags=cv2.SOLVEPNP_IPPE)
     except cv2.error:
         return float("inf"), 0.0, None
-    own = msac_cost(xyz, xy, K, rvec, tvec, config.max_error_sq)
-    # The noise variance from the median squared residual (a 2-D Gaussian's is 2 ln 2 sigma^2), robust to
-    # the few consensus points near the error bound; at least (0.2 px)^2, SIFT's own precision.
-    variance = max(float(np.median(reprojection_errors_sq(K, rvec, tvec, xyz, xy))) / (2 * np.log(2)), 0.04)
     R = rvec_to_matrix(rvec)
     mirrors = []
     for r, t in zip(rvecs[:n], tvecs[:n]):
@@ -192,7 +188,25 @@ def plane_mirror(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarra
     if not mirrors or max(m[0] for m in mirrors) < 1.0:
         return float("inf"), 0.0, None  # both solutions lead back to the pose: no mirror minimum
     angle, r, t = max(mirrors, key=lambda m: m[0])
-    return (msac_cost(xyz, xy, K, r, t, config.max_error_sq) - own) / variance, angle, np.concatenate([r, t])
+    mirror = np.concatenate([r, t])
+    return _evidence(xyz, xy, K, rvec, tvec, mirror, config.max_error_sq), angle, mirror
+
+
+def keypoint_evidence(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, pose: np.ndarray, other: np.ndarray,
+                      config: RansacConfig) -> float:
+    """How much better the points ``xyz`` -> ``xy`` fit ``pose`` than ``other`` (each (6,): rvec, tvec):
+    ``plane_ambiguity``'s evidence, for a given pair of poses (positive when ``pose`` fits better)."""
+    rvec, tvec = np.asarray(pose[:3], np.float64), np.asarray(pose[3:], np.float64)
+    xyz, xy = one_per_position(xyz, xy, K, rvec, tvec)
+    return _evidence(xyz, xy, K, rvec, tvec, np.asarray(other, np.float64), config.max_error_sq)
+
+
+def _evidence(xyz, xy, K, rvec, tvec, other, max_error_sq) -> float:
+    own = msac_cost(xyz, xy, K, rvec, tvec, max_error_sq)
+    # The noise variance from the median squared residual (a 2-D Gaussian's is 2 ln 2 sigma^2), robust to
+    # the few consensus points near the error bound; at least (0.2 px)^2, SIFT's own precision.
+    variance = max(float(np.median(reprojection_errors_sq(K, rvec, tvec, xyz, xy))) / (2 * np.log(2)), 0.04)
+    return (msac_cost(xyz, xy, K, other[:3], other[3:], max_error_sq) - own) / variance
 
 
 def msac_cost(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
