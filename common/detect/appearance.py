@@ -8,9 +8,9 @@ the face is warped into the frame under each pose and each pose is refined on th
 alignment: S. Baker, I. Matthews, "Lucas-Kanade 20 years on", IJCV 2004; here Levenberg-Marquardt over the
 six pose parameters, with the face's gain and offset solved in closed form at every step). The differences
 in squared residual between the two fits, summed over 8 x 8 cells of the face, are the samples of a t test
-whose square is the statistic the keypoints' evidence is (twice a log-likelihood ratio). The better pose
-is kept when it reaches the same bound (``min_evidence``); neither is reported otherwise, or when the
-model has no face. Cells that do not look like the face (an occluder) take no part.
+whose square is the statistic the keypoints' evidence is (twice a log-likelihood ratio). The two add, and
+the better pose is kept when their sum reaches the keypoints' bound (``min_evidence``); neither is reported
+otherwise, or when the model has no face. Cells that do not look like the face (an occluder) take no part.
 """
 from __future__ import annotations
 

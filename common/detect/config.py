@@ -107,7 +107,8 @@ class RansacConfig:
     A planar consensus whose mirror pose (the other IPPE solution) is more than ``max_ambiguity_deg`` away
     and less than ``min_evidence`` worse (twice the log-likelihood ratio, ``pose.plane_ambiguity``) is
     two-fold ambiguous: its hypothesis carries both poses, and step 7 keeps the one the plane's appearance
-    supports by ``min_evidence`` (``appearance``), or neither (``min_evidence`` 0 turns this off).
+    and keypoints together support by ``min_evidence`` (``appearance``), or neither (``min_evidence`` 0
+    turns this off).
     """
     iterations: int = 100
     lm_iterations: int = 200
