@@ -201,7 +201,9 @@ def keypoint_evidence(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, pose: np.n
     return _evidence(xyz, xy, K, rvec, tvec, np.asarray(other, np.float64), config.max_error_sq)
 
 
-def _evidence(xyz, xy, K, rvec, tvec, other, max_error_sq) -> float:
+def _evidence(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
+              other: np.ndarray, max_error_sq: float) -> float:
+    """``other``'s (6,) MSAC cost less the pose's, over the noise variance of the pose's residuals."""
     own = msac_cost(xyz, xy, K, rvec, tvec, max_error_sq)
     # The noise variance from the median squared residual (a 2-D Gaussian's is 2 ln 2 sigma^2), robust to
     # the few consensus points near the error bound; at least (0.2 px)^2, SIFT's own precision.
