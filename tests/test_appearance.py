@@ -116,7 +116,7 @@ def test_another_cards_face_decides_neither_pose(card):
     rvec, tvec = card_pose(35.0, 70.0)
     gray = cv2.cvtColor(scene(face, rvec, tvec), cv2.COLOR_BGR2GRAY)
     assert appearance_evidence(gray, other.faces[0], CAMERA, np.concatenate([rvec, tvec]),
-                               mirror_of(model, rvec, tvec)) == 0.0
+                               mirror_of(model, rvec, tvec)) is None
 
 
 def test_pinhole_crop_of_a_distorted_image_equals_opencvs_undistortion():

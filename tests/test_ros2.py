@@ -215,7 +215,10 @@ def test_launch_ros2_publishes_as_rmw_zenoh_to_a_subscriber_on_a_router_it_joins
     try:
         run = subprocess.run([sys.executable, "-m", "launcher.cli", "launch", "--connect", endpoint, "--ros2",
                               "--json", "--frames", "3"], cwd=ROOT, capture_output=True, text=True, timeout=180)
-        time.sleep(0.5)
+        deadline = time.monotonic() + 10.0  # the router forwards the last samples after the graph exits
+        while time.monotonic() < deadline and (len(samples) < 3 * len(TOPICS) or
+                                               sum(alive for alive, _ in tokens) > sum(not a for a, _ in tokens)):
+            time.sleep(0.05)
     finally:
         listener.close()
         router.close()

@@ -183,12 +183,13 @@ class FaceAlignment:
 
 
 def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.ndarray, other: np.ndarray,
-                        min_cells: int = 8) -> float:
+                        min_cells: int = 8) -> float | None:
     """How much better ``pose`` than ``other`` (each (6,): rvec, tvec) explains the face's pixels, each
     refined on them first: the squared t statistic of the cells' differences in squared residual (signed:
     positive when ``pose`` fits better), which is twice the log-likelihood ratio of the two for a Gaussian
-    mean; 0 with fewer than ``min_cells`` cells seen under both, or when under half of the cells seen look
-    like the face: then it is not this face that is seen (a look-alike, another card), or too little of it.
+    mean. None (the face is not seen) with fewer than ``min_cells`` cells seen under both, or when under
+    half of the cells seen look like the face: then it is not this face (a look-alike, another card), or
+    too little of it.
 
     The cells are the independent samples, so the test needs no noise model (blur, JPEG and resampling
     correlate neighbouring pixels' errors, and the face's print never matches the image exactly). Cells
@@ -199,11 +200,11 @@ def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.n
     seen = int(np.count_nonzero(alignment.n))
     alignment.keep(alignment.unoccluded(pose) & alignment.unoccluded(other))
     if 2 * int(np.count_nonzero(alignment.n)) < seen:
-        return 0.0
+        return None
     starts = [pose, other]
     for robust in (False, True):
         if int(np.count_nonzero(alignment.n)) < min_cells:
-            return 0.0
+            return None
         fits = [alignment.refine(p) for p in starts]
         starts = [f[1] for f in fits]
         best = min(fits, key=lambda f: f[0])
@@ -215,7 +216,7 @@ def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.n
     cells = alignment.n > 0
     delta = np.bincount(alignment.cell, fits[1][2] ** 2 - fits[0][2] ** 2, alignment.cells)[cells]
     if len(delta) < min_cells:
-        return 0.0
+        return None
     t = delta.mean() / (delta.std(ddof=1) / np.sqrt(len(delta)) + 1e-12)
     return float(np.sign(t) * t * t)
 
@@ -245,10 +246,10 @@ def resolve_plane_poses(hypotheses: list[Hypothesis], db: ModelDatabase, matches
             continue
         pose = np.concatenate([h.rvec, h.tvec]).astype(np.float64)
         evidence = appearance_evidence(gray, face, camera, pose, h.mirror)
-        if evidence != 0.0:  # the face is seen: its keypoints' evidence joins it
-            evidence += keypoint_evidence(matches.xyz[h.support].astype(np.float64),
-                                          matches.xy[h.support].astype(np.float64), camera.K, pose, h.mirror,
-                                          config)
+        if evidence is None:  # not this face, or too little of it: nothing decides
+            continue
+        evidence += keypoint_evidence(matches.xyz[h.support].astype(np.float64),
+                                      matches.xy[h.support].astype(np.float64), camera.K, pose, h.mirror, config)
         if evidence >= config.min_evidence:
             out.append(Hypothesis(h.model, h.rvec, h.tvec, h.support, h.score))
         elif evidence <= -config.min_evidence:
