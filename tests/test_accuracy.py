@@ -305,3 +305,32 @@ def test_a_match_on_a_box_face_turned_away_from_the_camera_leaves_the_verified_p
     assert sorted(kept[True].support.tolist()) == [*range(40), 41]
     assert sorted(kept[False].support.tolist()) == list(range(42))
     assert np.linalg.norm(kept[True].tvec - tvec) < 0.5 * np.linalg.norm(fitted[1] - tvec)
+
+
+def test_a_pose_left_with_two_points_on_faces_turned_to_the_camera_is_dropped_by_verification():
+    """A box pose supported by 20 matches on its back face, which no camera sees under it, and 2 on its
+    front face: refitted on the 2 alone it is undetermined, so verification drops it (it used to hand
+    LM two points, under the four a pose needs, and fail the frame)."""
+    from common.detect.geometry import box_faces
+    rng = np.random.default_rng(5)
+    K = np.array([[1100.0, 0, 640], [0, 1100.0, 360], [0, 0, 1]])
+    size = (0.12, 0.16, 0.08)
+    faces = box_faces(size)
+    points = []
+    for name, count in (("BACK", 20), ("FRONT", 2)):
+        centre, right, down, (w, h) = faces[name]
+        points.append(centre + np.outer(rng.uniform(-w / 2, w / 2, count), right)
+                      + np.outer(rng.uniform(-h / 2, h / 2, count), down))
+    xyz = np.vstack(points).astype(np.float32)
+    normals = np.vstack([np.tile([0.0, 0.0, 1.0], (20, 1)), np.tile([0.0, 0.0, -1.0], (2, 1))])
+    rvec, tvec = np.array([0.25, -0.3, 0.05]), np.array([0.03, -0.02, 0.6])
+    uv, _ = project_points(K, rvec, tvec, xyz)
+    desc = rng.integers(0, 60, (22, 128)).astype(np.uint8)
+    features = Features(uv.astype(np.float32), desc)
+    db = ModelDatabase([Model("box", xyz, desc, normals=normals)])
+    from common.detect.geometry import facing_camera
+    assert not facing_camera(rvec, tvec, xyz[:20], normals[:20]).any() and facing_camera(rvec, tvec, xyz[20:], normals[20:]).all()
+    _, out = verify_poses(features, db, _matches_of(db, features, np.arange(22)),
+                          [Hypothesis(0, rvec, tvec, np.arange(22))], K, DetectorConfig().fine,
+                          VerificationConfig(), MatchingConfig().same_point_m)
+    assert out == []

@@ -72,6 +72,8 @@ def consensus_refine(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates:
     every point near it; the last ``rounds`` use the bound itself, until the consensus stops changing
     (after K. Lebeda, J. Matas, O. Chum, "Fixing the locally optimized RANSAC", BMVC 2012).
     Returns (rvec, tvec, consensus) or None when fewer than 4 points remain."""
+    if len(inliers) < 4:
+        return None
     for width in widths + (1.0,) * rounds:
         rvec, tvec = refine_pose(xyz[inliers], xy[inliers], K, rvec, tvec, config.lm_iterations)
         err = reprojection_errors_sq(K, rvec, tvec, xyz[candidates], xy[candidates])
