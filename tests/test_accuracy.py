@@ -311,7 +311,7 @@ def test_a_pose_left_with_two_points_on_faces_turned_to_the_camera_is_dropped_by
     """A box pose supported by 20 matches on its back face, which no camera sees under it, and 2 on its
     front face: refitted on the 2 alone it is undetermined, so verification drops it (it used to hand
     LM two points, under the four a pose needs, and fail the frame)."""
-    from common.detect.geometry import box_faces
+    from common.detect.geometry import box_faces, facing_camera
     rng = np.random.default_rng(5)
     K = np.array([[1100.0, 0, 640], [0, 1100.0, 360], [0, 0, 1]])
     size = (0.12, 0.16, 0.08)
@@ -328,8 +328,8 @@ def test_a_pose_left_with_two_points_on_faces_turned_to_the_camera_is_dropped_by
     desc = rng.integers(0, 60, (22, 128)).astype(np.uint8)
     features = Features(uv.astype(np.float32), desc)
     db = ModelDatabase([Model("box", xyz, desc, normals=normals)])
-    from common.detect.geometry import facing_camera
-    assert not facing_camera(rvec, tvec, xyz[:20], normals[:20]).any() and facing_camera(rvec, tvec, xyz[20:], normals[20:]).all()
+    assert not facing_camera(rvec, tvec, xyz[:20], normals[:20]).any()
+    assert facing_camera(rvec, tvec, xyz[20:], normals[20:]).all()
     _, out = verify_poses(features, db, _matches_of(db, features, np.arange(22)),
                           [Hypothesis(0, rvec, tvec, np.arange(22))], K, DetectorConfig().fine,
                           VerificationConfig(), MatchingConfig().same_point_m)
