@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from bench.scenes import Card, Nuisance, card_face, render
-from common.detect.appearance import appearance_evidence, resolve_plane_poses
+from common.detect.appearance import FaceAlignment, appearance_evidence, resolve_plane_poses
 from common.detect.camera import Camera, pinhole_crop
 from common.detect.config import DetectorConfig
 from common.detect.geometry import project_points, rotation_angle_deg, rvec_to_matrix
@@ -141,3 +141,23 @@ def test_keypoint_evidence_of_the_ippe_mirror_is_plane_ambiguitys_evidence(card)
     evidence, _, mirror = plane_mirror(xyz, xy, CAMERA.K, rvec, tvec, FINE)
     assert mirror is not None and 0 < evidence < float("inf")
     assert keypoint_evidence(xyz, xy, CAMERA.K, np.concatenate([rvec, tvec]), mirror, FINE) == evidence
+
+
+def test_the_face_alignments_jacobian_is_the_derivative_of_its_residuals(card):
+    """On a smooth frame (the scene blurred by 3 px, where the Sobel gradients are the intensities'
+    derivative), each column of ``FaceAlignment.linearize``'s Jacobian, a turn applied on the left and a
+    translation step, matches central differences of its residuals to 10% (correlation over 0.99). Each
+    step moves the face about half a pixel: remap puts its samples on a 1/32 px grid."""
+    face, model = card
+    rvec, tvec = card_pose(35.0, 120.0)
+    gray = cv2.GaussianBlur(cv2.cvtColor(scene(face, rvec, tvec), cv2.COLOR_BGR2GRAY), (0, 0), 3.0)
+    alignment = FaceAlignment(gray, model.faces[0], CAMERA, [np.concatenate([rvec, tvec])])
+    R = rvec_to_matrix(rvec)
+    _, _, J = alignment.linearize(R, tvec)
+    for k, eps in enumerate([0.03, 0.03, 0.01, 1e-3, 1e-3, 2e-2]):
+        step = np.zeros(6)
+        step[k] = eps
+        ends = [alignment.linearize(rvec_to_matrix(s * step[:3]) @ R, tvec + s * step[3:])[1] for s in (1, -1)]
+        numeric = (ends[0] - ends[1]) / (2 * eps)
+        assert np.linalg.norm(J[:, k] - numeric) < 0.1 * np.linalg.norm(numeric), k
+        assert np.corrcoef(J[:, k], numeric)[0, 1] > 0.99, k

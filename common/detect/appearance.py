@@ -71,7 +71,9 @@ class FaceAlignment:
         if x1 > x0 and y1 > y0:
             crop, held = pinhole_crop(camera, gray, int(x0), int(y0), int(x1), int(y1))
             self.crop = crop.astype(np.float32)
-        self.gradient = tuple(cv2.Sobel(self.crop, cv2.CV_32F, dx, 1 - dx, ksize=3) / 8 for dx in (1, 0))
+        # the crop and its x and y gradients as one 3-channel image: one remap samples all three
+        self.sampled = cv2.merge([self.crop] + [cv2.Sobel(self.crop, cv2.CV_32F, dx, 1 - dx, ksize=3) / 8
+                                                for dx in (1, 0)])
         shift = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
         inside = np.ones(self.template.shape, bool)
         for H in homographies:  # template pixels that H takes at least 2 px inside the crop's image pixels
@@ -105,7 +107,7 @@ class FaceAlignment:
         gain (the median of those cells' own) and offset (the median remainder)."""
         R, t = rvec_to_matrix(np.asarray(pose[:3], np.float64)), np.asarray(pose[3:], np.float64)
         X = self.points @ R.T + t
-        seen = self._sample(self.crop, self._crop_xy(X, 1.0 / X[:, 2]))
+        seen = self._sample(self.crop, self._crop_xy(X, 1.0 / X[:, 2]))[:, 0]
 
         def cells(w):
             return np.bincount(self.cell, w, self.cells)
@@ -130,9 +132,10 @@ class FaceAlignment:
         return np.stack([fx * X[:, 0] * iz + cx, fy * X[:, 1] * iz + cy], 1) - self.origin
 
     def _sample(self, image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """``image`` (H, W) or (H, W, C) bilinearly at ``xy`` (N, 2): (N, C) float64."""
         m = xy.astype(np.float32).reshape(-1, 1, 2)
-        return cv2.remap(image, m[..., 0], m[..., 1], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_REPLICATE).reshape(-1).astype(np.float64)
+        out = cv2.remap(image, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(len(xy), image.shape[2] if image.ndim == 3 else 1).astype(np.float64)
 
     def linearize(self, R: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """Under the pose (R, t): the residuals (the crop's intensities at the pixels' projections less the
@@ -141,21 +144,17 @@ class FaceAlignment:
         Y = self.points @ R.T
         X = Y + t
         iz = 1.0 / X[:, 2]
-        fx, fy = self.K[0, 0], self.K[1, 1]
-        xy = self._crop_xy(X, iz)
-        seen = self._sample(self.crop, xy)
-        gx, gy = (self._sample(g, xy) for g in self.gradient)
-        zero = np.zeros_like(iz)
-        # d X / d(turn w) = w x Y: rows of each coordinate's derivative
-        dX = [np.stack([zero, Y[:, 2], -Y[:, 1]], 1), np.stack([-Y[:, 2], zero, Y[:, 0]], 1),
-              np.stack([Y[:, 1], -Y[:, 0], zero], 1)]
-        du_dX = (fx * iz, -fx * X[:, 0] * iz ** 2)
-        dv_dX = (fy * iz, -fy * X[:, 1] * iz ** 2)
-        du = np.hstack([du_dX[0][:, None] * dX[0] + du_dX[1][:, None] * dX[2],
-                        np.stack([du_dX[0], zero, du_dX[1]], 1)])
-        dv = np.hstack([dv_dX[0][:, None] * dX[1] + dv_dX[1][:, None] * dX[2],
-                        np.stack([zero, dv_dX[0], dv_dX[1]], 1)])
-        J = gx[:, None] * du + gy[:, None] * dv
+        seen, gx, gy = self._sample(self.sampled, self._crop_xy(X, iz)).T
+        # J = [Y x g, g] with g = dI/dX, the image gradient through the projection: a turn w moves X by
+        # w x Y, so dI/dw = g . (w x Y) = w . (Y x g); a translation step moves X by itself
+        J = np.empty((len(iz), 6))
+        g = J[:, 3:]
+        g[:, 0] = gx * (self.K[0, 0] * iz)
+        g[:, 1] = gy * (self.K[1, 1] * iz)
+        g[:, 2] = -(g[:, 0] * X[:, 0] + g[:, 1] * X[:, 1]) * iz
+        J[:, 0] = Y[:, 1] * g[:, 2] - Y[:, 2] * g[:, 1]
+        J[:, 1] = Y[:, 2] * g[:, 0] - Y[:, 0] * g[:, 2]
+        J[:, 2] = Y[:, 0] * g[:, 1] - Y[:, 1] * g[:, 0]
         r, J = self.fit_out(seen), self.fit_out(J)
         return float(r @ r), r, J
 
