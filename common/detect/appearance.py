@@ -107,7 +107,7 @@ class FaceAlignment:
         gain (the median of those cells' own) and offset (the median remainder)."""
         R, t = rvec_to_matrix(np.asarray(pose[:3], np.float64)), np.asarray(pose[3:], np.float64)
         X = self.points @ R.T + t
-        seen = self._sample(self.crop, self._crop_xy(X, 1.0 / X[:, 2]))[:, 0]
+        seen = self._sample(self._crop_xy(X, 1.0 / X[:, 2]))[:, 0]
 
         def cells(w):
             return np.bincount(self.cell, w, self.cells)
@@ -131,11 +131,11 @@ class FaceAlignment:
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         return np.stack([fx * X[:, 0] * iz + cx, fy * X[:, 1] * iz + cy], 1) - self.origin
 
-    def _sample(self, image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """``image`` (H, W) or (H, W, C) bilinearly at ``xy`` (N, 2): (N, C) float64."""
+    def _sample(self, xy: np.ndarray) -> np.ndarray:
+        """The crop and its x and y gradients bilinearly at crop points ``xy`` (N, 2): (N, 3) float64."""
         m = xy.astype(np.float32).reshape(-1, 1, 2)
-        out = cv2.remap(image, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return out.reshape(len(xy), image.shape[2] if image.ndim == 3 else 1).astype(np.float64)
+        out = cv2.remap(self.sampled, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(len(xy), 3).astype(np.float64)
 
     def linearize(self, R: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """Under the pose (R, t): the residuals (the crop's intensities at the pixels' projections less the
@@ -144,7 +144,7 @@ class FaceAlignment:
         Y = self.points @ R.T
         X = Y + t
         iz = 1.0 / X[:, 2]
-        seen, gx, gy = self._sample(self.sampled, self._crop_xy(X, iz)).T
+        seen, gx, gy = self._sample(self._crop_xy(X, iz)).T
         # J = [Y x g, g] with g = dI/dX, the image gradient through the projection: a turn w moves X by
         # w x Y, so dI/dw = g . (w x Y) = w . (Y x g); a translation step moves X by itself
         J = np.empty((len(iz), 6))
