@@ -14,12 +14,24 @@ from common.detect.features import Features, extract_features, read_image, to_gr
 from common.detect.matching import (MatchIndex, exact_nearest_per_model, exact_two_nearest, global_top_k, integer_rows,
                              match_features)
 from common.models.database import Model, ModelDatabase, load_database
-from common.detect.opencl_matching import choose_device, list_devices
+from common.detect.opencl_matching import OpenCLMatcher, choose_device, list_devices
 from real_data import CAMERA, IMAGES, MODELS, needs_real_data
 
 DEVICES = list_devices()
-needs_opencl = pytest.mark.skipif(
+has_device = pytest.mark.skipif(
     not DEVICES, reason="no OpenCL platform or device (pip install pyopencl pocl-binary-distribution for PoCL)")
+
+
+def _build_problem() -> str | None:
+    """Why the default device cannot run the matcher (None when it can)."""
+    device, reason = choose_device("")
+    if device is None:
+        return reason
+    return OpenCLMatcher(device, np.zeros((1, 128), np.float32), np.ones(1, np.float32), np.array([0, 1])).build_problem()
+
+
+BUILD_PROBLEM = _build_problem()
+needs_opencl = pytest.mark.skipif(BUILD_PROBLEM is not None, reason=f"{BUILD_PROBLEM}")
 ONLY_POCL = all("Portable Computing Language" in name for _, name, _ in DEVICES)
 
 
@@ -140,7 +152,7 @@ def test_opencl_equals_numpy_exact_on_a_synthetic_case(k):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
 
 
-@needs_opencl
+@has_device
 def test_device_choice_by_index_and_by_name():
     for index, name, device in DEVICES:
         assert choose_device(str(index))[0] == device
@@ -239,3 +251,17 @@ def test_the_exact_rule_finds_every_instance_moped_finds(exact_detections):
         fewer = {m: (n, exact[m]) for m, n in collections.Counter(o["model"] for o in moped[image]).items()
                  if exact[m] < n}
         assert fewer == {}, image
+
+
+@has_device
+@pytest.mark.skipif(BUILD_PROBLEM is None, reason="the default OpenCL device builds the kernel here")
+def test_a_device_that_cannot_build_the_kernel_falls_back_to_exact_with_one_warning_line(capfd):
+    db, queries = _synthetic()
+    index = MatchIndex(db, MatchingConfig(mode="opencl", threads=1))
+    warning = capfd.readouterr().err.strip().splitlines()
+    assert index._opencl is None
+    assert len(warning) == 1 and "cannot build the matching kernel" in warning[0] and "'exact'" in warning[0]
+    a = match_features(_features(queries), index)
+    b = match_features(_features(queries), MatchIndex(db, MatchingConfig(mode="exact", threads=1)))
+    np.testing.assert_array_equal(a.row, b.row)
+    np.testing.assert_array_equal(a.query, b.query)

@@ -198,6 +198,17 @@ class OpenCLMatcher:
             self._kernels[nb] = self.cl.Kernel(program, "nearest")
         return self._kernels[nb]
 
+    def build_problem(self) -> str | None:
+        """None when the device builds the kernel, else why not in one line: the compiler's first error
+        (PoCL's LLVM names no target for a CPU newer than itself: "unknown target CPU 'generic'")."""
+        try:
+            self.kernel(2)
+        except self.cl.Error as error:
+            log = [line.strip() for line in str(error).splitlines() if "error:" in line]
+            device = self.context.devices[0].name.strip()
+            return f"OpenCL device '{device}' cannot build the matching kernel ({(log or str(error).splitlines())[0]})"
+        return None
+
     def two_nearest(self, queries: np.ndarray, inv_queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """As ``exact_two_nearest``: rows (Q, M, 2) int64 (-1 where a model has < 2 rows), squared
         distances (Q, M, 2) float32, for uint8 (or exact-integer float) ``queries``."""
@@ -235,10 +246,13 @@ class OpenCLMatcher:
 
 def opencl_matcher(db: ModelDatabase, config: MatchingConfig, rows: np.ndarray,
                    inv_rows: np.ndarray) -> OpenCLMatcher | None:
-    """An ``OpenCLMatcher`` on ``config.opencl_device``, or None after one warning line on stderr."""
+    """An ``OpenCLMatcher`` on ``config.opencl_device`` that has built its kernel, or None after one
+    warning line on stderr (no such device, or it cannot build the kernel)."""
     device, reason = choose_device(config.opencl_device)
-    if device is None:
+    matcher = None if device is None else OpenCLMatcher(device, rows, inv_rows, db.offsets)
+    reason = reason if matcher is None else matcher.build_problem()
+    if reason is not None:
         print(f"moped: warning: {reason}: matching with 'exact' on the CPU instead (identical matches)",
               file=sys.stderr)
         return None
-    return OpenCLMatcher(device, rows, inv_rows, db.offsets)
+    return matcher
