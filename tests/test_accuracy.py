@@ -232,6 +232,20 @@ def test_guided_matching_takes_the_labels_unmatched_keypoints_and_no_clutter():
     assert after < 0.001 and after < before / 4
 
 
+def test_a_pose_fixed_on_its_face_takes_the_guided_matches_but_is_not_refitted_onto_them():
+    """The label of the guided-matching test with its pose marked fixed (aligned on a face's pixels, which
+    fix it better than the keypoints): verification still finds the other keypoints, and reports the
+    pose exactly as it came."""
+    K, db, features, rvec, tvec = _label_scene(np.random.default_rng(7), 80, 0.8)
+    matches = _matches_of(db, features, np.arange(12))
+    h = Hypothesis(0, *refine_pose(matches.xyz.astype(float), matches.xy.astype(float), K, rvec, tvec, 100),
+                   np.arange(12))
+    verified, kept = verify_poses(features, db, matches, [h], K, DetectorConfig().fine, VerificationConfig(),
+                                  MatchingConfig().same_point_m, fixed=[True])
+    assert len(kept) == 1 and len(set(verified.query[kept[0].support].tolist())) >= 72
+    assert np.array_equal(kept[0].rvec, h.rvec) and np.array_equal(kept[0].tvec, h.tvec)
+
+
 def test_verification_drops_a_pose_its_points_leave_free_and_keeps_a_determined_one():
     """A label seen by 60 points 0.5 m away is kept as it is (determined within ``guided_above``: no guided
     matching, no refit); 10 points on a 2 x 2 cm patch of it 1.5 m away fit a pose too, whose depth they

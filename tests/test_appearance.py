@@ -66,12 +66,12 @@ def test_a_70px_cards_face_tells_its_pose_from_the_mirror_its_keypoints_cannot(c
     assert np.sqrt(np.mean(np.sum((uv_true - uv_mirror) ** 2, axis=1))) < 1.0  # under a pixel: SIFT's noise
     gray = cv2.cvtColor(scene(face, rvec, tvec), cv2.COLOR_BGR2GRAY)
     truth = np.concatenate([rvec, tvec])
-    evidence = appearance_evidence(gray, model.faces[0], CAMERA, truth, mirror)
+    evidence = appearance_evidence(gray, model.faces[0], CAMERA, truth, mirror)[0]
     assert evidence >= MIN_EVIDENCE
-    assert appearance_evidence(gray, model.faces[0], CAMERA, mirror, truth) == pytest.approx(-evidence)
+    assert appearance_evidence(gray, model.faces[0], CAMERA, mirror, truth)[0] == pytest.approx(-evidence)
 
 
-def test_resolve_plane_poses_keeps_the_pose_the_face_supports_and_drops_the_plane_without_face_or_image(card):
+def test_resolve_plane_poses_keeps_the_pose_the_face_supports_aligned_on_it_and_drops_the_plane_without_face_or_image(card):
     face, model = card
     rvec, tvec = card_pose(40.0, 75.0)
     mirror = mirror_of(model, rvec, tvec)
@@ -81,13 +81,14 @@ def test_resolve_plane_poses_keeps_the_pose_the_face_supports_and_drops_the_plan
     plain = Hypothesis(0, rvec, tvec, support, 2.0)
     db = ModelDatabase([model])
     matches = card_matches(model, rvec, tvec)
-    resolved = resolve_plane_poses([wrong_first, plain], db, matches, gray, CAMERA, FINE)
-    assert [h.score for h in resolved] == [3.0, 2.0]
-    assert np.allclose(resolved[0].rvec, rvec) and np.allclose(resolved[0].tvec, tvec)
+    resolved, aligned = resolve_plane_poses([wrong_first, plain], db, matches, gray, CAMERA, FINE)
+    assert [h.score for h in resolved] == [3.0, 2.0] and aligned == [True, False]
+    assert rotation_angle_deg(rvec_to_matrix(resolved[0].rvec), rvec_to_matrix(rvec)) < 1.0
+    assert np.linalg.norm(resolved[0].tvec - tvec) < 0.01 * tvec[2]
     assert len(resolved[0].mirror) == 0 and resolved[1] is plain
     faceless = ModelDatabase([Model("card", model.points, model.descriptors, model.bbox, normals=model.normals)])
-    assert resolve_plane_poses([wrong_first, plain], faceless, matches, gray, CAMERA, FINE) == [plain]
-    assert resolve_plane_poses([wrong_first], db, matches, None, CAMERA, FINE) == []
+    assert resolve_plane_poses([wrong_first, plain], faceless, matches, gray, CAMERA, FINE) == ([plain], [False])
+    assert resolve_plane_poses([wrong_first], db, matches, None, CAMERA, FINE) == ([], [])
 
 
 @pytest.mark.parametrize("cover", ["flat", "textured"])
@@ -106,7 +107,7 @@ def test_a_card_a_third_covered_is_still_decided_for_its_true_pose(card, cover):
     block[:] = (90 if cover == "flat" else
                 cv2.GaussianBlur(rng.integers(0, 255, block.shape, dtype=np.uint8), (0, 0), 1.5))
     gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    assert appearance_evidence(gray, model.faces[0], CAMERA, np.concatenate([rvec, tvec]), mirror) >= MIN_EVIDENCE
+    assert appearance_evidence(gray, model.faces[0], CAMERA, np.concatenate([rvec, tvec]), mirror)[0] >= MIN_EVIDENCE
 
 
 def test_another_cards_face_decides_neither_pose(card):

@@ -7,8 +7,9 @@ the printed face of that plane (``Model.faces``), every pixel of the face can vo
 the face is warped into the frame under each pose and each pose is refined on the pixels (direct
 alignment: S. Baker, I. Matthews, "Lucas-Kanade 20 years on", IJCV 2004; here Levenberg-Marquardt over the
 six pose parameters, with the face's gain and offset solved in closed form at every step). The differences
-in squared residual between the two fits, summed over 8 x 8 cells of the face, are the samples of a t test
-whose square is the statistic the keypoints' evidence is (twice a log-likelihood ratio). The two add, and
+in squared residual between the two fits, summed over 8 x 8 cells of the face, are regressed on how much
+the two fits disagree in each cell; the squared t statistic of that slope is the statistic the keypoints'
+evidence is (twice a log-likelihood ratio). The two add, and
 the better pose is kept when their sum reaches the keypoints' bound (``min_evidence``); neither is reported
 otherwise, or when the model has no face. Cells that do not look like the face (an occluder) take no part.
 """
@@ -182,19 +183,20 @@ class FaceAlignment:
 
 
 def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.ndarray, other: np.ndarray,
-                        min_cells: int = 8) -> float | None:
+                        min_cells: int = 8) -> tuple[float, np.ndarray, np.ndarray] | None:
     """How much better ``pose`` than ``other`` (each (6,): rvec, tvec) explains the face's pixels, each
-    refined on them first: the squared t statistic of the cells' differences in squared residual (signed:
-    positive when ``pose`` fits better), which is twice the log-likelihood ratio of the two for a Gaussian
-    mean. None (the face is not seen) with fewer than ``min_cells`` cells seen under both, or when under
-    half of the cells seen look like the face: then it is not this face (a look-alike, another card), or
-    too little of it.
+    refined on them first: the squared t statistic (signed: positive when ``pose`` fits better) of how the
+    cells' differences in squared residual follow the two fits' disagreement there
+    (``cell_slope_evidence``), which is twice the log-likelihood ratio for a Gaussian slope. None (the
+    face is not seen) with fewer than ``min_cells`` cells seen under both, or when under half of the cells
+    seen look like the face: then it is not this face (a look-alike, another card), or too little of it.
 
     The cells are the independent samples, so the test needs no noise model (blur, JPEG and resampling
     correlate neighbouring pixels' errors, and the face's print never matches the image exactly). Cells
     that do not look like the face under both poses (``FaceAlignment.unoccluded``: an occluder) are left
     out first; after the first fits, so are pixels the better fit leaves more than three robust sigmas off
-    (a highlight), and both poses are refined again without them."""
+    (a highlight), and both poses are refined again without them. Returns (evidence, ``pose`` refined,
+    ``other`` refined)."""
     alignment = FaceAlignment(gray, face, camera, [pose, other])
     seen = int(np.count_nonzero(alignment.n))
     alignment.keep(alignment.unoccluded(pose) & alignment.unoccluded(other))
@@ -212,11 +214,28 @@ def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.n
             outliers = np.zeros(alignment.pixels.shape, bool)
             outliers[alignment.pixels] = np.abs(best[2]) > 3.0 * max(sigma, 1e-6)
             alignment.keep(alignment.pixels & ~outliers)
+    evidence = cell_slope_evidence(alignment, fits[0][2], fits[1][2], min_cells)
+    return None if evidence is None else (evidence, fits[0][1], fits[1][1])
+
+
+def cell_slope_evidence(alignment: FaceAlignment, r_pose: np.ndarray, r_other: np.ndarray,
+                        min_cells: int) -> float | None:
+    """The squared t statistic (signed) of the slope b in d_c = b s_c + e_c over the cells c: d_c sums the
+    difference in squared residual r_other^2 - r_pose^2, s_c the squared difference (r_other - r_pose)^2
+    of the two fits' residuals. If ``pose`` is right, r_other = r_pose + (what ``other`` mispredicts), so
+    d_c = s_c + noise (b = 1); if ``other`` is, b = -1. Regressing on s_c weighs each cell by how much the
+    two poses disagree there: a small plane's two poses differ only near its far corners, and the mean of
+    d_c (a plain t test of the cells) spends most of its samples on cells where they agree, and counts
+    the spread of the signal itself as noise. None with fewer than ``min_cells`` cells."""
     cells = alignment.n > 0
-    delta = np.bincount(alignment.cell, fits[1][2] ** 2 - fits[0][2] ** 2, alignment.cells)[cells]
-    if len(delta) < min_cells:
+    d = np.bincount(alignment.cell, r_other ** 2 - r_pose ** 2, alignment.cells)[cells]
+    s = np.bincount(alignment.cell, (r_other - r_pose) ** 2, alignment.cells)[cells]
+    if len(d) < min_cells:
         return None
-    t = delta.mean() / (delta.std(ddof=1) / np.sqrt(len(delta)) + 1e-12)
+    ss = float(s @ s) + 1e-12
+    slope = float(s @ d) / ss
+    sigma = np.sqrt(float(np.sum((d - slope * s) ** 2)) / (len(d) - 1))
+    t = slope * np.sqrt(ss) / (sigma + 1e-12)
     return float(np.sign(t) * t * t)
 
 
@@ -229,28 +248,33 @@ def plane_face(db: ModelDatabase, h: Hypothesis, points: np.ndarray) -> Face | N
 
 
 def resolve_plane_poses(hypotheses: list[Hypothesis], db: ModelDatabase, matches: Matches,
-                        gray: np.ndarray | None, camera: Camera, config: RansacConfig) -> list[Hypothesis]:
+                        gray: np.ndarray | None, camera: Camera,
+                        config: RansacConfig) -> tuple[list[Hypothesis], list[bool]]:
     """The hypotheses, each two-fold ambiguous one (``mirror`` set) replaced by whichever of its two
     poses the evidence of its keypoints (``pose.keypoint_evidence``) and of its face's appearance
     (``appearance_evidence``) together support by at least ``config.min_evidence``: two log-likelihood
-    ratios of nearly independent measurements, so they add. Left out when it has no face, no image is
-    given, or neither pose is that much better. ``gray`` is the frame as it comes from ``camera``."""
-    out = []
+    ratios of nearly independent measurements, so they add. The pose kept is the one aligned on the face's
+    pixels, which fix a small plane's rotation better than its few keypoints do. Left out when it has no
+    face, no image is given, or neither pose is that much better. ``gray`` is the frame as it comes from
+    ``camera``. Returns the hypotheses and, for each, whether its pose is such an aligned one."""
+    out, aligned = [], []
     for h in hypotheses:
         if len(h.mirror) == 0:
             out.append(h)
+            aligned.append(False)
             continue
         face = plane_face(db, h, matches.xyz[h.support]) if gray is not None else None
         if face is None:
             continue
         pose = np.concatenate([h.rvec, h.tvec]).astype(np.float64)
-        evidence = appearance_evidence(gray, face, camera, pose, h.mirror)
-        if evidence is None:  # not this face, or too little of it: nothing decides
+        compared = appearance_evidence(gray, face, camera, pose, h.mirror)
+        if compared is None:  # not this face, or too little of it: nothing decides
             continue
+        evidence, on_face, mirror_on_face = compared
         evidence += keypoint_evidence(matches.xyz[h.support].astype(np.float64),
                                       matches.xy[h.support].astype(np.float64), camera.K, pose, h.mirror, config)
-        if evidence >= config.min_evidence:
-            out.append(Hypothesis(h.model, h.rvec, h.tvec, h.support, h.score))
-        elif evidence <= -config.min_evidence:
-            out.append(Hypothesis(h.model, h.mirror[:3].copy(), h.mirror[3:].copy(), h.support, h.score))
-    return out
+        if abs(evidence) >= config.min_evidence:
+            kept = on_face if evidence > 0 else mirror_on_face
+            out.append(Hypothesis(h.model, kept[:3].copy(), kept[3:].copy(), h.support, h.score))
+            aligned.append(True)
+    return out, aligned

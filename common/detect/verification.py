@@ -84,14 +84,18 @@ def guided_matches(keypoints: cKDTree, unit: np.ndarray, db: ModelDatabase, h: H
 
 def verify_pose(h: Hypothesis, frame: "GuidedSearch", db: ModelDatabase, matches: Matches,
                 K: np.ndarray, fine: RansacConfig, config: VerificationConfig,
-                same_point_m: float) -> tuple[Hypothesis, np.ndarray, np.ndarray] | None:
+                same_point_m: float, fixed: bool = False) -> tuple[Hypothesis, np.ndarray, np.ndarray] | None:
     """One hypothesis verified (``verify_poses``): (the refitted hypothesis, its guided matches' feature
     indices and database rows), or None when it is dropped. The hypothesis' support is its own matches.
     Only a pose its own inliers leave freer than ``config.guided_above`` of its distance looks for more
-    points: one determined better than that moves within its noise (and costs 1-2 ms a pose)."""
+    points: one determined better than that moves within its noise (and costs 1-2 ms a pose). A ``fixed``
+    pose (aligned on its face's pixels, which fix it better than its keypoints) is judged and given its
+    guided matches, but not refitted."""
     rvec, tvec, support = h.rvec, h.tvec, h.support
     seen = facing_camera(rvec, tvec, matches.xyz[support], db.normals[matches.row[support]])
-    if not seen.all():  # matches on surfaces turned away: refit on the rest
+    if fixed:
+        support = support[seen]
+    elif not seen.all():  # matches on surfaces turned away: refit on the rest
         support = support[seen]
         err = reprojection_errors_sq(K, rvec, tvec, matches.xyz[support], matches.xy[support])
         refined = consensus_refine(matches.xyz.astype(np.float64), matches.xy.astype(np.float64), K, support,
@@ -114,7 +118,8 @@ def verify_pose(h: Hypothesis, frame: "GuidedSearch", db: ModelDatabase, matches
         xyz = np.concatenate([xyz, db.points[row]]).astype(np.float64)
         xy = np.concatenate([xy, features.xy[query]]).astype(np.float64)
         everything = np.arange(len(xyz))  # all within the bound already: one LM, then the consensus
-        refined = consensus_refine(xyz, xy, K, everything, everything, rvec, tvec, fine, widths=(), rounds=1)
+        refined = (rvec, tvec, everything) if fixed else consensus_refine(
+            xyz, xy, K, everything, everything, rvec, tvec, fine, widths=(), rounds=1)
         if refined is None:
             return None
         rvec, tvec, consensus = refined
@@ -141,14 +146,16 @@ class GuidedSearch:
 
 def verify_poses(features: Features, db: ModelDatabase, matches: Matches, hypotheses: list[Hypothesis],
                  K: np.ndarray, fine: RansacConfig, config: VerificationConfig,
-                 same_point_m: float) -> tuple[Matches, list[Hypothesis]]:
+                 same_point_m: float, fixed: list[bool] | None = None) -> tuple[Matches, list[Hypothesis]]:
     """Each final hypothesis with guided matches added (``guided_matches``; off when ``config.guided`` is
-    false), refitted, and kept when determined (``verify_pose``). Returns the frame's matches with the guided
-    ones appended (each kept hypothesis' ``support`` indexes them) and the kept hypotheses, in their order.
-    (A thread pool over the hypotheses was measured no faster: most of the work holds the GIL.)"""
+    false), refitted unless ``fixed`` says so, and kept when determined (``verify_pose``). Returns the frame's
+    matches with the guided ones appended (each kept hypothesis' ``support`` indexes them) and the kept
+    hypotheses, in their order. (A thread pool over the hypotheses was measured no faster: most of the work
+    holds the GIL.)"""
     args = (GuidedSearch(features), db, matches, K, fine, config, same_point_m)
+    fixed = fixed or [False] * len(hypotheses)
     kept, queries, rows, count = [], [matches.query], [matches.row], len(matches)
-    for result in (verify_pose(h, *args) for h in hypotheses):
+    for result in (verify_pose(h, *args, f) for h, f in zip(hypotheses, fixed)):
         if result is None:
             continue
         h, query, row = result
