@@ -110,6 +110,39 @@ def test_a_card_a_third_covered_is_still_decided_for_its_true_pose(card, cover):
     assert appearance_evidence(gray, model.faces[0], CAMERA, np.concatenate([rvec, tvec]), mirror)[0] >= MIN_EVIDENCE
 
 
+def test_a_card_mostly_blank_is_decided_by_its_printed_part(card):
+    """A face whose left 60% is blank paper: its blank cells look like nothing, under any pose, and are
+    neither evidence nor a sign that the face is not there; the printed part decides."""
+    face = card[0].copy()
+    face[:, : int(face.shape[1] * 0.6)] = 235
+    model = build_planar_model(face, WIDTH, "blank")
+    rvec, tvec = card_pose(35.0, 70.0)
+    gray = cv2.cvtColor(scene(face, rvec, tvec), cv2.COLOR_BGR2GRAY)
+    evidence = appearance_evidence(gray, model.faces[0], CAMERA, np.concatenate([rvec, tvec]),
+                                   mirror_of(model, rvec, tvec))
+    assert evidence is not None and evidence[0] >= MIN_EVIDENCE
+
+
+def test_a_nearly_face_on_cards_two_poses_that_its_face_aligns_onto_one_are_decided_for_that_pose(card):
+    """Tilted 3 degrees, its two poses 6 degrees either side (9 and -3): neither the face nor noisy keypoints
+    reach the evidence needed, but the face's alignment takes both to one pose, the only minimum its
+    pixels have, and that is reported."""
+    face, model = card
+    rvec, tvec = card_pose(3.0, 80.0)
+    gray = cv2.cvtColor(scene(face, rvec, tvec), cv2.COLOR_BGR2GRAY)
+    pose, other = (np.concatenate(card_pose(tilt, 80.0)) for tilt in (9.0, -3.0))
+    matches = card_matches(model, rvec, tvec, noise_px=1.5)
+    support = np.arange(0, len(model.points), len(model.points) // 12)
+    h = Hypothesis(0, pose[:3], pose[3:], support, 3.0, mirror=other)
+    evidence, on_face, other_on_face = appearance_evidence(gray, model.faces[0], CAMERA, pose, other)
+    evidence += keypoint_evidence(matches.xyz[support].astype(np.float64), matches.xy[support].astype(np.float64),
+                                  CAMERA.K, pose, other, FINE)
+    assert abs(evidence) < MIN_EVIDENCE
+    assert rotation_angle_deg(rvec_to_matrix(on_face[:3]), rvec_to_matrix(other_on_face[:3])) < 1.0
+    resolved, aligned = resolve_plane_poses([h], ModelDatabase([model]), matches, gray, CAMERA, FINE)
+    assert aligned == [True] and rotation_angle_deg(rvec_to_matrix(resolved[0].rvec), rvec_to_matrix(rvec)) < 1.0
+
+
 def test_another_cards_face_decides_neither_pose(card):
     """The poses of card 7 judged with card 8's face: hardly a cell looks like it, so nothing is decided."""
     face, model = card

@@ -175,11 +175,14 @@ def stop_remote_and_graph(remote, launch, grace=15):
         launch.proc.communicate(timeout=30)
 
 
-def assert_in_process(results, images):
-    """The results are the real frames' in-process detections, in order (no frame lost, none dropped)."""
+def assert_in_process(results, images, diagnostics=lambda: ""):
+    """The results are the real frames' in-process detections, in order (no frame lost, none dropped); a lost
+    frame is named with ``diagnostics()`` (the launcher's stderr says which stage dropped it, and why)."""
     reference = dict(zip(sorted(p.name for p in IMAGES.glob("*.jpg")),
                          in_process(MODELS, load_camera(CAMERA), sorted(IMAGES.glob("*.jpg")))))
-    assert [r["image"] for r in results] == [str(p) for p in images]
+    printed = [r["image"] for r in results]
+    assert printed == [str(p) for p in images], \
+        f"frames missing: {sorted(set(map(str, images)) - set(printed))}\n{diagnostics()}"
     assert_same(results, [reference[p.name.split("_", 1)[1]] for p in images])
 
 
@@ -245,7 +248,7 @@ def test_a_remote_worker_cut_off_mid_run_has_its_work_reassigned_and_rejoins_whe
         stop_remote_and_graph(worker, launch, grace=10)
     print("\n".join(timeline))
 
-    assert_in_process(results, images)
+    assert_in_process(results, images, diagnostics)
     assert gone - cut < 8.0, f"the cut link was noticed after {gone - cut:.1f} s (lease 3 s)\n{diagnostics()}"
     assert all("reassigned to coarse" in line for line in reassigned), diagnostics()
     left_frames = [int(line.split("frame ")[1].split(":")[0]) for line in reassigned]
@@ -358,7 +361,7 @@ def test_a_remote_stage_all_with_no_files_gives_in_process_results_loses_no_fram
         stop_remote_and_graph(remote, launch)
     print("\n".join(timeline))
 
-    assert_in_process(results, images)  # no frame lost, none dropped
+    assert_in_process(results, images, diagnostics)  # no frame lost, none dropped
     assert any("moped[source]: remote-extraction left: frames " in line for line in launch.stderr), diagnostics()
     by = [r["by"] for r in results]
     assert any(b["extraction"] == "remote-extraction" for b in by) and \

@@ -7,11 +7,12 @@ the printed face of that plane (``Model.faces``), every pixel of the face can vo
 the face is warped into the frame under each pose and each pose is refined on the pixels (direct
 alignment: S. Baker, I. Matthews, "Lucas-Kanade 20 years on", IJCV 2004; here Levenberg-Marquardt over the
 six pose parameters, with the face's gain and offset solved in closed form at every step). The differences
-in squared residual between the two fits, summed over 8 x 8 cells of the face, are regressed on how much
-the two fits disagree in each cell; the squared t statistic of that slope is the statistic the keypoints'
-evidence is (twice a log-likelihood ratio). The two add, and
-the better pose is kept when their sum reaches the keypoints' bound (``min_evidence``); neither is reported
-otherwise, or when the model has no face. Cells that do not look like the face (an occluder) take no part.
+in squared residual between the two fits, summed over cells of the face about 8 x 8 image pixels, are
+regressed on how much the two fits disagree in each cell; the squared t statistic of that slope is the
+statistic the keypoints' evidence is (twice a log-likelihood ratio). The two add, and the better pose is
+kept when their sum reaches the keypoints' bound (``min_evidence``); neither is reported otherwise, or when
+the model has no face. Cells that look like the face under neither pose (an occluder) take no part, nor do
+cells printed blank, which look like nothing.
 """
 from __future__ import annotations
 
@@ -22,11 +23,12 @@ from common.detect.camera import Camera, pinhole_crop
 from common.detect.geometry import matrix_to_rvec, rvec_to_matrix
 from common.detect.config import RansacConfig
 from common.detect.matching import Matches
-from common.detect.pose import Hypothesis, keypoint_evidence
+from common.detect.pose import Hypothesis, keypoint_evidence, near_pose
 from common.models.database import Face, ModelDatabase
 
 TEMPLATE_MAX_SIDE = 128  # px: the face is compared at about its projected size, and never larger than this
-CELL = 8                 # template px: the side of the cells, the t test's samples and what an occluder covers
+CELL = 8                 # image px: about the side of the cells, the test's samples and what an occluder covers
+FLAT_STD = 2.0           # grey levels: a face cell with less contrast than a camera's noise shows no pattern
 
 
 def face_homography(K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, face: Face) -> np.ndarray:
@@ -65,6 +67,9 @@ class FaceAlignment:
         corners = np.concatenate([face_corners(face, H) for H in homographies])
         area = float(abs(cv2.contourArea(face_corners(face, homographies[0]).astype(np.float32))))
         self.template, S = face_template(face, max(area, 1.0))
+        # the cells' side in template pixels: CELL image pixels (the template has 1-2 pixels a side to one)
+        per_px = np.sqrt(self.template.size / max(area, 1.0))
+        self.cell_side = int(np.clip(round(CELL * per_px), CELL, 2 * CELL))
         x0, y0 = np.maximum(np.floor(corners.min(0)).astype(int) - margin, 0)
         x1, y1 = np.minimum(np.ceil(corners.max(0)).astype(int) + margin, [gray.shape[1], gray.shape[0]])
         self.origin = np.array([x0, y0], np.float64)
@@ -90,10 +95,13 @@ class FaceAlignment:
         v, u = np.nonzero(pixels)
         self.points = (self.to_model @ np.stack([u, v, np.ones_like(u)]).astype(np.float64)).T
         self.t = self.template[pixels].astype(np.float64)
-        cells_x = -(-self.template.shape[1] // CELL)
-        self.cell = (v // CELL) * cells_x + u // CELL
+        cells_x = -(-self.template.shape[1] // self.cell_side)
+        self.cell = (v // self.cell_side) * cells_x + u // self.cell_side
         self.cells = int(self.cell.max()) + 1 if len(self.cell) else 0
         self.n = np.bincount(self.cell, None, self.cells)
+        mean = np.bincount(self.cell, self.t, self.cells) / np.maximum(self.n, 1)
+        spread = np.bincount(self.cell, self.t * self.t, self.cells) / np.maximum(self.n, 1) - mean * mean
+        self.textured = (self.n > 0) & (spread >= FLAT_STD ** 2)  # the cells whose print shows a pattern
         self.basis = np.stack([(self.t - self.t.mean()) / (self.t.std() + 1e-9), np.ones_like(self.t)], 1)
         self.basis_pinv = np.linalg.pinv(self.basis)
 
@@ -188,19 +196,22 @@ def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.n
     refined on them first: the squared t statistic (signed: positive when ``pose`` fits better) of how the
     cells' differences in squared residual follow the two fits' disagreement there
     (``cell_slope_evidence``), which is twice the log-likelihood ratio for a Gaussian slope. None (the
-    face is not seen) with fewer than ``min_cells`` cells seen under both, or when under half of the cells
-    seen look like the face: then it is not this face (a look-alike, another card), or too little of it.
+    face is not seen) with fewer than ``min_cells`` cells compared, or when under half of the cells in view
+    whose print has a pattern (``FLAT_STD``) look like the face: then it is not this face (a look-alike,
+    another card), or too little of it. A blank cell looks like nothing under any pose, so it is no sign
+    of either.
 
     The cells are the independent samples, so the test needs no noise model (blur, JPEG and resampling
-    correlate neighbouring pixels' errors, and the face's print never matches the image exactly). Cells
-    that do not look like the face under both poses (``FaceAlignment.unoccluded``: an occluder) are left
-    out first; after the first fits, so are pixels the better fit leaves more than three robust sigmas off
-    (a highlight), and both poses are refined again without them. Returns (evidence, ``pose`` refined,
-    ``other`` refined)."""
+    correlate neighbouring pixels' errors, and the face's print never matches the image exactly); a cell is
+    about ``CELL`` image pixels a side, whatever the template's resolution, so that each holds as many
+    independent samples. Cells that look like the face under neither pose (``FaceAlignment.unoccluded``:
+    an occluder) are left out first (a cell only one pose explains is the evidence sought); after the first
+    fits, so are pixels the better fit leaves more than three robust sigmas off (a highlight), and both
+    poses are refined again without them. Returns (evidence, ``pose`` refined, ``other`` refined)."""
     alignment = FaceAlignment(gray, face, camera, [pose, other])
-    seen = int(np.count_nonzero(alignment.n))
-    alignment.keep(alignment.unoccluded(pose) & alignment.unoccluded(other))
-    if 2 * int(np.count_nonzero(alignment.n)) < seen:
+    seen = int(np.count_nonzero(alignment.textured))
+    alignment.keep(alignment.unoccluded(pose) | alignment.unoccluded(other))
+    if 2 * int(np.count_nonzero(alignment.textured)) < seen:
         return None
     starts = [pose, other]
     for robust in (False, True):
@@ -253,10 +264,13 @@ def resolve_plane_poses(hypotheses: list[Hypothesis], db: ModelDatabase, matches
     """The hypotheses, each two-fold ambiguous one (``mirror`` set) replaced by whichever of its two
     poses the evidence of its keypoints (``pose.keypoint_evidence``) and of its face's appearance
     (``appearance_evidence``) together support by at least ``config.min_evidence``: two log-likelihood
-    ratios of nearly independent measurements, so they add. The pose kept is the one aligned on the face's
-    pixels, which fix a small plane's rotation better than its few keypoints do. Left out when it has no
-    face, no image is given, or neither pose is that much better. ``gray`` is the frame as it comes from
-    ``camera``. Returns the hypotheses and, for each, whether its pose is such an aligned one."""
+    ratios of nearly independent measurements, so they add; or, whatever the evidence, when the face's
+    alignment takes both poses to one (``pose.near_pose``): the pixels then have one minimum, not two (a
+    plane nearly face-on, whose two poses lie a few degrees either side of it). The pose kept is the one
+    aligned on the face's pixels, which fix a small plane's rotation better than its few keypoints do. Left
+    out when it has no face, no image is given, or neither pose is that much better. ``gray`` is the frame
+    as it comes from ``camera``. Returns the hypotheses and, for each, whether its pose is such an aligned
+    one."""
     out, aligned = [], []
     for h in hypotheses:
         if len(h.mirror) == 0:
@@ -273,7 +287,8 @@ def resolve_plane_poses(hypotheses: list[Hypothesis], db: ModelDatabase, matches
         evidence, on_face, mirror_on_face = compared
         evidence += keypoint_evidence(matches.xyz[h.support].astype(np.float64),
                                       matches.xy[h.support].astype(np.float64), camera.K, pose, h.mirror, config)
-        if abs(evidence) >= config.min_evidence:
+        one_minimum = near_pose((on_face[:3], on_face[3:]), mirror_on_face)  # the pixels lead both to one pose
+        if abs(evidence) >= config.min_evidence or one_minimum:
             kept = on_face if evidence > 0 else mirror_on_face
             out.append(Hypothesis(h.model, kept[:3].copy(), kept[3:].copy(), h.support, h.score))
             aligned.append(True)

@@ -93,10 +93,8 @@ def verify_pose(h: Hypothesis, frame: "GuidedSearch", db: ModelDatabase, matches
     guided matches, but not refitted."""
     rvec, tvec, support = h.rvec, h.tvec, h.support
     seen = facing_camera(rvec, tvec, matches.xyz[support], db.normals[matches.row[support]])
-    if fixed:
-        support = support[seen]
-    elif not seen.all():  # matches on surfaces turned away: refit on the rest
-        support = support[seen]
+    support = support[seen]  # not the matches on surfaces turned away
+    if not (fixed or seen.all()):  # refit on the rest
         err = reprojection_errors_sq(K, rvec, tvec, matches.xyz[support], matches.xy[support])
         refined = consensus_refine(matches.xyz.astype(np.float64), matches.xy.astype(np.float64), K, support,
                                    support[err < fine.max_error_sq], rvec, tvec, fine, widths=(), rounds=1)
