@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from bench.scenes import Card, Nuisance, card_face, render
-from common.detect.appearance import FaceAlignment, appearance_evidence, resolve_plane_poses
+from common.detect.appearance import FaceAlignment, appearance_evidence, midpoint_pose, resolve_plane_poses
 from common.detect.camera import Camera, pinhole_crop
 from common.detect.config import DetectorConfig
 from common.detect.geometry import project_points, rotation_angle_deg, rvec_to_matrix
@@ -123,10 +123,11 @@ def test_a_card_mostly_blank_is_decided_by_its_printed_part(card):
     assert evidence is not None and evidence[0] >= MIN_EVIDENCE
 
 
-def test_a_nearly_face_on_cards_two_poses_that_its_face_aligns_onto_one_are_decided_for_that_pose(card):
-    """Tilted 3 degrees, its two poses 6 degrees either side (9 and -3): neither the face nor noisy keypoints
-    reach the evidence needed, but the face's alignment takes both to one pose, the only minimum its
-    pixels have, and that is reported."""
+def test_a_nearly_face_on_cards_undecided_poses_give_their_midpoint_nearer_the_truth_than_either(card):
+    """80 px wide, tilted 3 degrees, its two poses 6 degrees either side (9 and -3): neither the face nor
+    noisy keypoints reach the evidence needed, and the face's alignment leaves the two a few degrees apart
+    in the shallow valley its blurred print has along the tilt; their midpoint is reported, within
+    ``max_ambiguity_deg`` of whichever is right and here nearer the truth than either pose given."""
     face, model = card
     rvec, tvec = card_pose(3.0, 80.0)
     gray = cv2.cvtColor(scene(face, rvec, tvec), cv2.COLOR_BGR2GRAY)
@@ -138,9 +139,44 @@ def test_a_nearly_face_on_cards_two_poses_that_its_face_aligns_onto_one_are_deci
     evidence += keypoint_evidence(matches.xyz[support].astype(np.float64), matches.xy[support].astype(np.float64),
                                   CAMERA.K, pose, other, FINE)
     assert abs(evidence) < MIN_EVIDENCE
-    assert rotation_angle_deg(rvec_to_matrix(on_face[:3]), rvec_to_matrix(other_on_face[:3])) < 1.0
+    assert 1.0 < rotation_angle_deg(rvec_to_matrix(on_face[:3]), rvec_to_matrix(other_on_face[:3])) < 2 * FINE.max_ambiguity_deg
     resolved, aligned = resolve_plane_poses([h], ModelDatabase([model]), matches, gray, CAMERA, FINE)
-    assert aligned == [True] and rotation_angle_deg(rvec_to_matrix(resolved[0].rvec), rvec_to_matrix(rvec)) < 1.0
+    middle = midpoint_pose(on_face, other_on_face)
+    assert aligned == [True] and np.allclose(np.r_[resolved[0].rvec, resolved[0].tvec], middle)
+    for start in (on_face, other_on_face):
+        assert rotation_angle_deg(rvec_to_matrix(middle[:3]), rvec_to_matrix(start[:3])) <= FINE.max_ambiguity_deg
+    error = rotation_angle_deg(rvec_to_matrix(resolved[0].rvec), rvec_to_matrix(rvec))
+    assert error < min(rotation_angle_deg(rvec_to_matrix(p[:3]), rvec_to_matrix(rvec)) for p in (pose, other))
+
+
+def test_a_mirror_within_max_ambiguity_deg_that_nothing_decides_leaves_the_keypoints_pose(card):
+    """Without a face to compare, a plane whose mirror lies 8 degrees from its pose is reported at its
+    pose (both are within ``max_ambiguity_deg`` of it); one whose mirror lies 30 degrees away, as neither."""
+    _, model = card
+    faceless = ModelDatabase([Model("card", model.points, model.descriptors, model.bbox, normals=model.normals)])
+    rvec, tvec = card_pose(4.0, 80.0)
+    matches = card_matches(model, rvec, tvec)
+    support = np.arange(len(model.points))
+    near = Hypothesis(0, rvec, tvec, support, 3.0, mirror=np.concatenate(card_pose(-4.0, 80.0)))
+    far = Hypothesis(0, rvec, tvec, support, 3.0, mirror=np.concatenate(card_pose(-26.0, 80.0)))
+    resolved, aligned = resolve_plane_poses([near, far], faceless, matches, None, CAMERA, FINE)
+    assert aligned == [False] and len(resolved) == 1 and len(resolved[0].mirror) == 0
+    assert np.array_equal(resolved[0].rvec, rvec) and np.array_equal(resolved[0].tvec, tvec)
+
+
+def test_the_face_is_compared_through_a_blur_within_half_a_pixel_of_the_images(card):
+    """Cards rendered through Gaussian blurs of 0.5-2 px are compared through a template blurred alike
+    (``FaceAlignment.match_blur``), the more the blurrier the image."""
+    face, model = card
+    rvec, tvec = card_pose(30.0, 90.0)
+    matched = []
+    for blur in (0.5, 1.0, 1.5, 2.0):
+        image = render([Card(7, WIDTH, rvec, tvec, "card", 1.1, 5.0, face)], CAMERA, 3,
+                       Nuisance(light=0.15, blur=blur, noise=2.5, jpeg=85, occluders=0)).image
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        matched.append(FaceAlignment(gray, model.faces[0], CAMERA, [np.concatenate([rvec, tvec])]).blur)
+        assert abs(matched[-1] - blur) <= 0.5
+    assert matched == sorted(matched) and matched[0] < matched[-1]
 
 
 def test_another_cards_face_decides_neither_pose(card):

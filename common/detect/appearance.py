@@ -10,9 +10,11 @@ six pose parameters, with the face's gain and offset solved in closed form at ev
 in squared residual between the two fits, summed over cells of the face about 8 x 8 image pixels, are
 regressed on how much the two fits disagree in each cell; the squared t statistic of that slope is the
 statistic the keypoints' evidence is (twice a log-likelihood ratio). The two add, and the better pose is
-kept when their sum reaches the keypoints' bound (``min_evidence``); neither is reported otherwise, or when
-the model has no face. Cells that look like the face under neither pose (an occluder) take no part, nor do
-cells printed blank, which look like nothing.
+kept when their sum reaches the keypoints' bound (``min_evidence``); a plane nearly face-on, whose two
+aligned poses stay near each other, gets their midpoint; neither is reported otherwise, or when the model
+has no face (``resolve_plane_poses``). Cells that look like the face under neither pose (an occluder) take
+no part, nor do cells printed blank, which look like nothing. The print is compared through the blur
+that explains the image best (``FaceAlignment.match_blur``).
 """
 from __future__ import annotations
 
@@ -20,15 +22,17 @@ import cv2
 import numpy as np
 
 from common.detect.camera import Camera, pinhole_crop
-from common.detect.geometry import matrix_to_rvec, rvec_to_matrix
+from common.detect.geometry import matrix_to_rvec, rotation_angle_deg, rvec_to_matrix
 from common.detect.config import RansacConfig
 from common.detect.matching import Matches
-from common.detect.pose import Hypothesis, keypoint_evidence, near_pose
+from common.detect.pose import Hypothesis, keypoint_evidence
 from common.models.database import Face, ModelDatabase
 
 TEMPLATE_MAX_SIDE = 128  # px: the face is compared at about its projected size, and never larger than this
 CELL = 8                 # image px: about the side of the cells, the test's samples and what an occluder covers
 FLAT_STD = 2.0           # grey levels: a face cell with less contrast than a camera's noise shows no pattern
+BLURS = (0.0, 0.5, 1.0, 1.5, 2.0)  # image px: Gaussian sigmas the face's print may be seen through
+CONVERGED = 1e-6         # the pixels' alignment stops when a step lowers its cost by less than this of it
 
 
 def face_homography(K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, face: Face) -> np.ndarray:
@@ -65,11 +69,11 @@ class FaceAlignment:
         self.face, self.K = face, camera.K
         homographies = [face_homography(self.K, p[:3], p[3:], face) for p in poses]
         corners = np.concatenate([face_corners(face, H) for H in homographies])
-        area = float(abs(cv2.contourArea(face_corners(face, homographies[0]).astype(np.float32))))
+        area = float(np.mean([abs(cv2.contourArea(face_corners(face, H).astype(np.float32))) for H in homographies]))
         self.template, S = face_template(face, max(area, 1.0))
         # the cells' side in template pixels: CELL image pixels (the template has 1-2 pixels a side to one)
-        per_px = np.sqrt(self.template.size / max(area, 1.0))
-        self.cell_side = int(np.clip(round(CELL * per_px), CELL, 2 * CELL))
+        self.per_px = np.sqrt(self.template.size / max(area, 1.0))
+        self.cell_side = int(np.clip(round(CELL * self.per_px), CELL, 2 * CELL))
         x0, y0 = np.maximum(np.floor(corners.min(0)).astype(int) - margin, 0)
         x1, y1 = np.minimum(np.ceil(corners.max(0)).astype(int) + margin, [gray.shape[1], gray.shape[0]])
         self.origin = np.array([x0, y0], np.float64)
@@ -88,6 +92,26 @@ class FaceAlignment:
             inside &= cv2.erode(seen, np.ones((3, 3), np.uint8), iterations=2) > 0
         self.to_model = face.to_model @ S
         self.keep(inside)
+        self.match_blur(poses)
+
+    def match_blur(self, poses: list[np.ndarray]) -> None:
+        """Blur the template as the camera blurred the face: by whichever of ``BLURS`` lets it explain the
+        crop best (least residual) under the best of ``poses``. Lens, focus, motion and resampling blur an
+        image; a sharp print compared with it leaves residuals along every edge of its pattern, and a pose
+        a few degrees off that smears the print where it is sharpest can then fit the image better than the
+        true one (a 86 px card 20 degrees off was preferred so by twice the log-likelihood ratio 155)."""
+        sharp, self.blur = self.template, 0.0
+        if not self.pixels.any():
+            return
+        templates = [cv2.GaussianBlur(sharp, (0, 0), s * self.per_px) if s > 0 else sharp for s in BLURS]
+        costs = []
+        for template in templates:
+            self.template = template
+            self.keep(self.pixels)
+            costs.append(min(self.linearize(rvec_to_matrix(p[:3]), p[3:])[0] for p in poses))
+        best = int(np.argmin(costs))
+        self.blur, self.template = BLURS[best], templates[best]
+        self.keep(self.pixels)
 
     def keep(self, pixels: np.ndarray) -> None:
         """Compare the template pixels ``pixels`` (a mask of the template) from now on."""
@@ -167,9 +191,11 @@ class FaceAlignment:
         r, J = self.fit_out(seen), self.fit_out(J)
         return float(r @ r), r, J
 
-    def refine(self, pose: np.ndarray, iterations: int = 30) -> tuple[float, np.ndarray, np.ndarray]:
+    def refine(self, pose: np.ndarray, iterations: int = 60) -> tuple[float, np.ndarray, np.ndarray]:
         """``pose`` (6,: rvec, tvec) refined on the pixels by Levenberg-Marquardt: (sum of squared
-        residuals, pose, residuals)."""
+        residuals, pose, residuals). It stops when a step lowers the cost by under ``CONVERGED`` of it: a
+        nearly face-on plane's pixels fix its tilt only along a shallow valley, where a looser stop leaves
+        two starts degrees apart on the way to one minimum."""
         R, t = rvec_to_matrix(np.asarray(pose[:3], np.float64)), np.asarray(pose[3:], np.float64).copy()
         cost, r, J = self.linearize(R, t)
         damping = 1e-3
@@ -179,7 +205,7 @@ class FaceAlignment:
             R2, t2 = rvec_to_matrix(step[:3]) @ R, t + step[3:]
             trial = self.linearize(R2, t2)
             if trial[0] < cost:
-                done = cost - trial[0] < 1e-4 * cost
+                done = cost - trial[0] < CONVERGED * cost
                 R, t, (cost, r, J), damping = R2, t2, trial, damping * 0.3
                 if done:
                     break
@@ -261,35 +287,60 @@ def plane_face(db: ModelDatabase, h: Hypothesis, points: np.ndarray) -> Face | N
 def resolve_plane_poses(hypotheses: list[Hypothesis], db: ModelDatabase, matches: Matches,
                         gray: np.ndarray | None, camera: Camera,
                         config: RansacConfig) -> tuple[list[Hypothesis], list[bool]]:
-    """The hypotheses, each two-fold ambiguous one (``mirror`` set) replaced by whichever of its two
-    poses the evidence of its keypoints (``pose.keypoint_evidence``) and of its face's appearance
-    (``appearance_evidence``) together support by at least ``config.min_evidence``: two log-likelihood
-    ratios of nearly independent measurements, so they add; or, whatever the evidence, when the face's
-    alignment takes both poses to one (``pose.near_pose``): the pixels then have one minimum, not two (a
-    plane nearly face-on, whose two poses lie a few degrees either side of it). The pose kept is the one
-    aligned on the face's pixels, which fix a small plane's rotation better than its few keypoints do. Left
-    out when it has no face, no image is given, or neither pose is that much better. ``gray`` is the frame
-    as it comes from ``camera``. Returns the hypotheses and, for each, whether its pose is such an aligned
-    one."""
+    """The hypotheses, each two-fold ambiguous one (``mirror`` set) replaced by a pose its face's pixels
+    give (``decide_plane_pose``); where nothing decides (no face, no image, too little of the face seen,
+    or two poses too far apart for either to stand for both), by the keypoints' pose when its mirror lies
+    within ``config.max_ambiguity_deg`` of it, and by neither otherwise. ``gray`` is the frame as it comes
+    from ``camera``. Returns the hypotheses and, for each, whether its pose is one the face gave."""
     out, aligned = [], []
     for h in hypotheses:
-        if len(h.mirror) == 0:
-            out.append(h)
-            aligned.append(False)
-            continue
-        face = plane_face(db, h, matches.xyz[h.support]) if gray is not None else None
-        if face is None:
-            continue
-        pose = np.concatenate([h.rvec, h.tvec]).astype(np.float64)
-        compared = appearance_evidence(gray, face, camera, pose, h.mirror)
-        if compared is None:  # not this face, or too little of it: nothing decides
-            continue
-        evidence, on_face, mirror_on_face = compared
-        evidence += keypoint_evidence(matches.xyz[h.support].astype(np.float64),
-                                      matches.xy[h.support].astype(np.float64), camera.K, pose, h.mirror, config)
-        one_minimum = near_pose((on_face[:3], on_face[3:]), mirror_on_face)  # the pixels lead both to one pose
-        if abs(evidence) >= config.min_evidence or one_minimum:
-            kept = on_face if evidence > 0 else mirror_on_face
-            out.append(Hypothesis(h.model, kept[:3].copy(), kept[3:].copy(), h.support, h.score))
+        decided = decide_plane_pose(h, db, matches, gray, camera, config) if len(h.mirror) else None
+        if decided is not None:
+            out.append(decided)
             aligned.append(True)
+        elif len(h.mirror) == 0 or apart_deg(h.rvec, h.mirror[:3]) <= config.max_ambiguity_deg:
+            out.append(h if len(h.mirror) == 0 else Hypothesis(h.model, h.rvec, h.tvec, h.support, h.score))
+            aligned.append(False)
     return out, aligned
+
+
+def decide_plane_pose(h: Hypothesis, db: ModelDatabase, matches: Matches, gray: np.ndarray | None,
+                      camera: Camera, config: RansacConfig) -> Hypothesis | None:
+    """The pose of ``h``'s plane its face's pixels give: both poses are aligned on the face
+    (``appearance_evidence``), and the one the evidence of its keypoints (``pose.keypoint_evidence``) and
+    of its pixels together support by at least ``config.min_evidence`` is kept (two log-likelihood ratios
+    of nearly independent measurements, so they add). When neither is, but the two aligned poses lie
+    within twice ``config.max_ambiguity_deg`` of each other, their midpoint (``midpoint_pose``), which is
+    within ``max_ambiguity_deg`` of whichever is right: a plane nearly face-on has its two poses either side
+    of the truth, and its pixels fix its tilt only along a shallow valley between them. None otherwise, or
+    when the model has no face on that plane or too little of it is seen."""
+    face = plane_face(db, h, matches.xyz[h.support]) if gray is not None else None
+    if face is None:
+        return None
+    pose = np.concatenate([h.rvec, h.tvec]).astype(np.float64)
+    compared = appearance_evidence(gray, face, camera, pose, h.mirror)
+    if compared is None:  # not this face, or too little of it
+        return None
+    evidence, on_face, mirror_on_face = compared
+    evidence += keypoint_evidence(matches.xyz[h.support].astype(np.float64),
+                                  matches.xy[h.support].astype(np.float64), camera.K, pose, h.mirror, config)
+    if abs(evidence) >= config.min_evidence:
+        kept = on_face if evidence > 0 else mirror_on_face
+    elif apart_deg(on_face[:3], mirror_on_face[:3]) <= 2 * config.max_ambiguity_deg:
+        kept = midpoint_pose(on_face, mirror_on_face)
+    else:
+        return None
+    return Hypothesis(h.model, kept[:3].copy(), kept[3:].copy(), h.support, h.score)
+
+
+def apart_deg(rvec_a: np.ndarray, rvec_b: np.ndarray) -> float:
+    """The angle (degrees) of the rotation between two rotation vectors."""
+    return rotation_angle_deg(rvec_to_matrix(rvec_a), rvec_to_matrix(rvec_b))
+
+
+def midpoint_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The pose (6,: rvec, tvec) halfway between poses ``a`` and ``b``: half the rotation from one to the
+    other, the mean translation."""
+    Ra = rvec_to_matrix(a[:3])
+    R = Ra @ rvec_to_matrix(0.5 * matrix_to_rvec(Ra.T @ rvec_to_matrix(b[:3])))
+    return np.concatenate([matrix_to_rvec(R), 0.5 * (a[3:] + b[3:])])

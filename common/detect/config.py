@@ -104,10 +104,11 @@ class RansacConfig:
 
     ``max_error_sq`` is the squared reprojection error (px^2) under which a correspondence is consistent;
     a hypothesis needs at least ``min_inliers`` of them. ``max_objects`` hypotheses are sought per cluster.
-    A planar consensus whose mirror pose (the other IPPE solution) is more than ``max_ambiguity_deg`` away
-    and less than ``min_evidence`` worse (twice the log-likelihood ratio, ``pose.plane_ambiguity``) is
-    two-fold ambiguous: its hypothesis carries both poses, and step 7 keeps the one the plane's appearance
-    and keypoints together support by ``min_evidence`` (``appearance``), or neither (``min_evidence`` 0
+    A planar consensus whose mirror pose (the other IPPE solution, refined: a second minimum) is less than
+    ``min_evidence`` worse (twice the log-likelihood ratio, ``pose.plane_ambiguity``) is two-fold
+    ambiguous: its hypothesis carries both poses, and step 7 keeps the one the plane's appearance and
+    keypoints together support by ``min_evidence`` (``appearance``); where nothing decides, the keypoints'
+    pose when the mirror is within ``max_ambiguity_deg`` of it, and neither otherwise (``min_evidence`` 0
     turns this off).
     """
     iterations: int = 100

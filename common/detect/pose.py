@@ -223,10 +223,11 @@ def msac_cost(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, 
 def ambiguous_mirror(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
                      config: RansacConfig) -> np.ndarray | None:
     """The mirror pose (6,: rvec, tvec) of a planar consensus that cannot tell its pose from it: the
-    mirror is more than ``max_ambiguity_deg`` away and less than ``min_evidence`` less likely
-    (``plane_ambiguity``); None otherwise."""
-    evidence, angle, mirror = plane_mirror(xyz, xy, K, rvec, tvec, config)
-    return mirror if angle > config.max_ambiguity_deg and evidence < config.min_evidence else None
+    mirror is a second minimum (``plane_mirror``), less than ``min_evidence`` less likely; None otherwise.
+    However near the mirror: a plane nearly face-on has its two poses a few degrees either side of its
+    true one, and the keypoints' choice can then be further from it than the two are apart."""
+    evidence, _, mirror = plane_mirror(xyz, xy, K, rvec, tvec, config)
+    return mirror if evidence < config.min_evidence else None
 
 
 def prior_refine(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates: np.ndarray, prior: np.ndarray,
