@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from bench.scenes import Card, Nuisance, card_face, render
-from common.detect.appearance import FaceAlignment, appearance_evidence, midpoint_pose, resolve_plane_poses
+from common.detect.appearance import FaceAlignment, appearance_evidence, resolve_plane_poses
 from common.detect.camera import Camera, pinhole_crop
 from common.detect.config import DetectorConfig
-from common.detect.geometry import project_points, rotation_angle_deg, rvec_to_matrix
+from common.detect.geometry import midpoint_pose, project_points, rotation_angle_deg, rvec_to_matrix
 from common.detect.matching import Matches
 from common.detect.pose import Hypothesis, keypoint_evidence, plane_mirror, refine_pose
 from common.models.builders import build_planar_model

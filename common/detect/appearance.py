@@ -18,11 +18,13 @@ that explains the image best (``FaceAlignment.match_blur``).
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
 from common.detect.camera import Camera, pinhole_crop
-from common.detect.geometry import matrix_to_rvec, rotation_angle_deg, rvec_to_matrix
+from common.detect.geometry import matrix_to_rvec, midpoint_pose, rvec_angle_deg, rvec_to_matrix
 from common.detect.config import RansacConfig
 from common.detect.matching import Matches
 from common.detect.pose import Hypothesis, keypoint_evidence
@@ -107,22 +109,27 @@ class FaceAlignment:
         costs = []
         for template in templates:
             self.template = template
-            self.keep(self.pixels)
+            self.sample_template()
             costs.append(min(self.linearize(rvec_to_matrix(p[:3]), p[3:])[0] for p in poses))
         best = int(np.argmin(costs))
         self.blur, self.template = BLURS[best], templates[best]
-        self.keep(self.pixels)
+        self.sample_template()
 
     def keep(self, pixels: np.ndarray) -> None:
         """Compare the template pixels ``pixels`` (a mask of the template) from now on."""
         self.pixels = pixels
         v, u = np.nonzero(pixels)
         self.points = (self.to_model @ np.stack([u, v, np.ones_like(u)]).astype(np.float64)).T
-        self.t = self.template[pixels].astype(np.float64)
         cells_x = -(-self.template.shape[1] // self.cell_side)
         self.cell = (v // self.cell_side) * cells_x + u // self.cell_side
         self.cells = int(self.cell.max()) + 1 if len(self.cell) else 0
         self.n = np.bincount(self.cell, None, self.cells)
+        self.sample_template()
+
+    def sample_template(self) -> None:
+        """The template's values at the compared pixels, the cells they show a pattern in, and the gain
+        and offset basis: what ``keep`` derives from the template itself (``match_blur`` changes it)."""
+        self.t = self.template[self.pixels].astype(np.float64)
         mean = np.bincount(self.cell, self.t, self.cells) / np.maximum(self.n, 1)
         spread = np.bincount(self.cell, self.t * self.t, self.cells) / np.maximum(self.n, 1) - mean * mean
         self.textured = (self.n > 0) & (spread >= FLAT_STD ** 2)  # the cells whose print shows a pattern
@@ -298,8 +305,8 @@ def resolve_plane_poses(hypotheses: list[Hypothesis], db: ModelDatabase, matches
         if decided is not None:
             out.append(decided)
             aligned.append(True)
-        elif len(h.mirror) == 0 or apart_deg(h.rvec, h.mirror[:3]) <= config.max_ambiguity_deg:
-            out.append(h if len(h.mirror) == 0 else Hypothesis(h.model, h.rvec, h.tvec, h.support, h.score))
+        elif len(h.mirror) == 0 or rvec_angle_deg(h.rvec, h.mirror[:3]) <= config.max_ambiguity_deg:
+            out.append(h if len(h.mirror) == 0 else replace(h, mirror=np.zeros(0)))
             aligned.append(False)
     return out, aligned
 
@@ -326,21 +333,9 @@ def decide_plane_pose(h: Hypothesis, db: ModelDatabase, matches: Matches, gray: 
                                   matches.xy[h.support].astype(np.float64), camera.K, pose, h.mirror, config)
     if abs(evidence) >= config.min_evidence:
         kept = on_face if evidence > 0 else mirror_on_face
-    elif apart_deg(on_face[:3], mirror_on_face[:3]) <= 2 * config.max_ambiguity_deg:
+    elif rvec_angle_deg(on_face[:3], mirror_on_face[:3]) <= 2 * config.max_ambiguity_deg:
         kept = midpoint_pose(on_face, mirror_on_face)
     else:
         return None
     return Hypothesis(h.model, kept[:3].copy(), kept[3:].copy(), h.support, h.score)
 
-
-def apart_deg(rvec_a: np.ndarray, rvec_b: np.ndarray) -> float:
-    """The angle (degrees) of the rotation between two rotation vectors."""
-    return rotation_angle_deg(rvec_to_matrix(rvec_a), rvec_to_matrix(rvec_b))
-
-
-def midpoint_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The pose (6,: rvec, tvec) halfway between poses ``a`` and ``b``: half the rotation from one to the
-    other, the mean translation."""
-    Ra = rvec_to_matrix(a[:3])
-    R = Ra @ rvec_to_matrix(0.5 * matrix_to_rvec(Ra.T @ rvec_to_matrix(b[:3])))
-    return np.concatenate([matrix_to_rvec(R), 0.5 * (a[3:] + b[3:])])

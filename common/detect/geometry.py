@@ -41,6 +41,19 @@ def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def rvec_angle_deg(rvec_a: np.ndarray, rvec_b: np.ndarray) -> float:
+    """The angle (degrees) of the rotation between two rotation vectors."""
+    return rotation_angle_deg(rvec_to_matrix(rvec_a), rvec_to_matrix(rvec_b))
+
+
+def midpoint_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The pose (6,: rvec, tvec) halfway between poses ``a`` and ``b``: half the rotation from one to the
+    other, the mean translation."""
+    Ra = rvec_to_matrix(a[:3])
+    R = Ra @ rvec_to_matrix(0.5 * matrix_to_rvec(Ra.T @ rvec_to_matrix(b[:3])))
+    return np.concatenate([matrix_to_rvec(R), 0.5 * (a[3:] + b[3:])])
+
+
 def facing_camera(rvec: np.ndarray, tvec: np.ndarray, X: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Whether each object point X (N, 3) with outward ``normals`` (N, 3) faces the camera under the pose
     (its normal points to the camera's side of its tangent plane); True where the normal is unknown (0)."""

@@ -18,7 +18,8 @@ import numpy as np
 
 from common.detect.clustering import Cluster
 from common.detect.config import RansacConfig
-from common.detect.geometry import point_keys, reprojection_errors_sq, rotation_angle_deg, rvec_to_matrix
+from common.detect.geometry import (point_keys, reprojection_errors_sq, rotation_angle_deg, rvec_angle_deg,
+                                    rvec_to_matrix)
 
 
 @dataclass
@@ -247,7 +248,7 @@ def near_pose(refined: tuple, prior: np.ndarray, max_deg: float = 2.0, max_relat
     distance of the pose ``prior`` (rvec, tvec): LM from either ends in the same minimum, so the prior
     need not be refined again (on the real frames that is most clusters: 12 ms a frame otherwise)."""
     rvec, tvec = refined[0], refined[1]
-    return (rotation_angle_deg(rvec_to_matrix(rvec), rvec_to_matrix(prior[:3])) < max_deg
+    return (rvec_angle_deg(rvec, prior[:3]) < max_deg
             and float(np.linalg.norm(tvec - prior[3:])) < max_relative * float(np.linalg.norm(prior[3:])))
 
 
