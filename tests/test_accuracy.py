@@ -15,7 +15,7 @@ from common.detect.features import Features, extract_features, to_gray
 from common.detect.geometry import project_points
 from common.detect.matching import Matches, MatchIndex, match_features
 from common.models.database import Model, ModelDatabase
-from common.detect.pose import Hypothesis, plane_ambiguity, pose_uncertainty, refine_pose
+from common.detect.pose import Hypothesis, keypoint_evidence, plane_ambiguity, pose_uncertainty, refine_pose
 from common.detect.verification import verify_poses
 
 HELD_OUT_SEED = HELD_OUT_FROM  # the first held-out seed, fixed before it was ever run
@@ -139,6 +139,26 @@ def test_a_distant_planes_mirror_pose_is_told_apart_only_when_perspective_shows_
     assert found[600][0] > 1000
     evidence, angle = found[50]
     assert evidence < DetectorConfig().fine.min_evidence and 50 < angle < 70
+
+
+def test_keypoint_evidence_of_a_fitted_pose_over_the_true_one_averages_its_six_degrees_of_freedom():
+    """The keypoints' evidence is twice a log-likelihood ratio: a pose fitted by LM to N noisy points beats
+    the true pose by a chi-square of 6 degrees of freedom, mean 6, however few the points. 400 draws each of
+    10 and of 18 points on a card 0.8 m away, tilted 34 degrees, 0.4 px noise. (The release before took the
+    noise from the fitted residuals' median, without their 2N - 6 degrees of freedom: a mean of 8.8 with 10.)"""
+    K = np.array([[1100.0, 0, 640], [0, 1100.0, 360], [0, 0, 1]])
+    config = RansacConfig(max_error_sq=5.0)
+    truth = np.array([0.6, 0.2, 0.0, 0.02, -0.01, 0.8])
+    for n in (10, 18):
+        rng = np.random.default_rng(5)
+        evidence = []
+        for _ in range(400):
+            xyz = np.column_stack([rng.uniform(-0.05, 0.05, (n, 2)), np.zeros(n)])
+            uv, _ = project_points(K, truth[:3], truth[3:], xyz)
+            uv = uv + rng.normal(0, 0.4, uv.shape)
+            fitted = np.concatenate(refine_pose(xyz, uv, K, truth[:3], truth[3:], 100))
+            evidence.append(keypoint_evidence(xyz, uv, K, fitted, truth, config))
+        assert 5.3 < np.mean(evidence) < 6.8, (n, np.mean(evidence))
 
 
 def test_a_keypoint_described_at_two_orientations_counts_once_in_mirror_evidence_and_pose_uncertainty():

@@ -33,6 +33,31 @@ def test_visible_fraction_follows_the_painters_order_and_the_frame():
     assert 0.2 < vis["edge"] < 0.8
 
 
+def test_a_small_card_is_drawn_where_its_pose_projects_each_of_its_marks():
+    """A face-on card 73 px wide (its 400 x 300 face shrunk 146 x 110 before warping, the two sides by
+    different factors): the centroids of 20 dark marks printed on it lie within 0.1 px of where OpenCV's
+    ``projectPoints`` puts them (0.07 px at most: the shrinking's own resampling). One factor for both sides
+    drew it 0.5% too tall, its marks up to 0.25 px off, and a face-on card then fits best tilted by degrees."""
+    import cv2
+    camera = camera_for((640, 480))
+    face = np.full((300, 400, 3), 255, np.uint8)
+    marks = [(u, v) for u in (45, 125, 200, 275, 355) for v in (40, 110, 190, 260)]
+    for u, v in marks:
+        face[v - 5:v + 6, u - 5:u + 6] = 0
+    width = 0.12
+    card = Card(0, width, np.zeros(3), np.array([0.0, 0.0, camera.fx * width / 73.0]), "marks", texture=face)
+    gray = cv2.cvtColor(render([card], camera, seed=0, nuisance=CLEAN).image, cv2.COLOR_BGR2GRAY).astype(float)
+    s = width / 400
+    points = np.array([[(u + 0.5 - 200) * s, (v + 0.5 - 150) * s, 0.0] for u, v in marks])
+    expected = cv2.projectPoints(points, np.zeros(3), card.tvec, camera.K, None)[0].reshape(-1, 2)
+    for x, y in expected:
+        x0, y0 = int(round(x)) - 4, int(round(y)) - 4
+        dark = 255.0 - gray[y0:y0 + 9, x0:x0 + 9]
+        yy, xx = np.mgrid[y0:y0 + 9, x0:x0 + 9]
+        centroid = np.array([(dark * xx).sum(), (dark * yy).sum()]) / dark.sum()
+        assert np.abs(centroid - (x, y)).max() < 0.1, (centroid, (x, y))
+
+
 def test_score_pairs_one_to_one_within_the_tolerance():
     camera = camera_for((640, 480))
     cards = [Card(0, 0.2, np.zeros(3), np.array([-0.1, 0.0, 0.6]), "a"),

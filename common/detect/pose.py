@@ -208,9 +208,12 @@ def _evidence(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray, 
               other: np.ndarray, max_error_sq: float) -> float:
     """``other``'s (6,) MSAC cost less the pose's, over the noise variance of the pose's residuals."""
     own = msac_cost(xyz, xy, K, rvec, tvec, max_error_sq)
-    # The noise variance from the median squared residual (a 2-D Gaussian's is 2 ln 2 sigma^2), robust to
-    # the few consensus points near the error bound; at least (0.2 px)^2, SIFT's own precision.
-    variance = max(float(np.median(reprojection_errors_sq(K, rvec, tvec, xyz, xy))) / (2 * np.log(2)), 0.04)
+    # The noise variance of the pose's residuals over their 2N - 6 degrees of freedom (as in
+    # ``pose_uncertainty``); at least (0.2 px)^2, SIFT's own precision. Not their median: keypoints' errors
+    # are heavy-tailed and partly shared (a blob matched at two scales, the same shift in every view of a
+    # small tilted card), and a variance the tail does not widen let the few far points decide with evidence
+    # of 15-100 for a mirror pose 35-81 degrees off; nor over all 2N residuals (too high by 2N / (2N - 6)).
+    variance = max(own / max(2 * len(xyz) - 6, 1), 0.04)
     return (msac_cost(xyz, xy, K, other[:3], other[3:], max_error_sq) - own) / variance
 
 
