@@ -37,7 +37,7 @@ def held_out(tmp_path_factory):
 
 
 @pytest.mark.xfail(strict=True, reason="seed 1000 reports 20 cards, one of them 15 degrees off a card 23% visible "
-                                       "(0.95); held-out seeds 1072-1095 together 0.994 (README, Accuracy)")
+                                       "(0.95); held-out seeds 1101-1124 together 0.996 (README, Accuracy)")
 def test_held_out_cards_at_least_80px_are_reported_with_precision_0_99(held_out):
     r = held_out[CARDS_80]
     assert r["detections"] >= 10 and r["precision"] >= 0.99
@@ -48,8 +48,8 @@ def test_held_out_boxes_and_cans_are_reported_within_1cm_3deg_with_precision_0_9
     assert r["detections"] >= 8 and r["precision"] >= 0.98
 
 
-@pytest.mark.xfail(strict=True, reason="seed 1000 finds 17 of its 19 cards (0.89); held-out seeds 1072-1095 "
-                                       "together find 0.98, 430 of 440 (README, Accuracy)")
+@pytest.mark.xfail(strict=True, reason="seed 1000 finds 17 of its 19 cards (0.89); held-out seeds 1101-1124 "
+                                       "together find 0.97, 427 of 440 (README, Accuracy)")
 def test_held_out_cards_at_least_80px_are_found_with_recall_0_9(held_out):
     assert held_out[CARDS_80]["recall"] >= 0.9
 
