@@ -18,7 +18,7 @@ import numpy as np
 
 from common.models.builders import build_planar_model
 from common.detect.camera import Camera
-from common.detect.geometry import matrix_to_rvec, rvec_to_matrix
+from common.detect.geometry import matrix_to_rvec, resized_to_source, rvec_to_matrix
 from common.models.database import Model, ModelDatabase
 from common.scenes.render import Placement, render_solid
 from common.scenes.synthetic import CardPlacement, background, card_homography
@@ -180,15 +180,13 @@ def _draw_card(img: np.ndarray, ids: np.ndarray, K: np.ndarray, card: Card, iden
         return area
     face = full = card.face()
     scale = np.sqrt(area / (face.shape[0] * face.shape[1]))
-    fx = fy = 1.0
     if scale < 0.5:  # a camera integrates over its pixels: shrink the face first instead of aliasing it
         f = min(1.0, 2.0 * scale)
         face = cv2.resize(face, (max(2, round(face.shape[1] * f)), max(2, round(face.shape[0] * f))),
                           interpolation=cv2.INTER_AREA)
-        # each side's own factor: the two round differently, and one factor for both drew the card up to
-        # 0.5% too tall or too wide for its pose (a face-on card then looks tilted by several degrees)
-        fx, fy = face.shape[1] / full.shape[1], face.shape[0] / full.shape[0]
-    A = np.array([[1 / fx, 0, 0.5 / fx - 0.5], [0, 1 / fy, 0.5 / fy - 0.5], [0, 0, 1.0]])
+    # each side by its own factor: one for both drew a small card up to 0.5% too tall or too wide for its
+    # pose (a face-on card then looks tilted by several degrees)
+    A = resized_to_source(face.shape[:2], full.shape[:2])
     placement = CardPlacement(full, card.width, card.rvec, card.tvec)
     H_roi = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]]) @ card_homography(K, placement) @ A
     size = (x1 - x0, y1 - y0)

@@ -2,6 +2,7 @@
 benchmark (outputs exist and are well-formed; timings are never checked)."""
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -38,7 +39,6 @@ def test_a_small_card_is_drawn_where_its_pose_projects_each_of_its_marks():
     different factors): the centroids of 20 dark marks printed on it lie within 0.1 px of where OpenCV's
     ``projectPoints`` puts them (0.07 px at most: the shrinking's own resampling). One factor for both sides
     drew it 0.5% too tall, its marks up to 0.25 px off, and a face-on card then fits best tilted by degrees."""
-    import cv2
     camera = camera_for((640, 480))
     face = np.full((300, 400, 3), 255, np.uint8)
     marks = [(u, v) for u in (45, 125, 200, 275, 355) for v in (40, 110, 190, 260)]

@@ -54,6 +54,15 @@ def midpoint_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.concatenate([matrix_to_rvec(R), 0.5 * (a[3:] + b[3:])])
 
 
+def resized_to_source(resized: tuple[int, int], source: tuple[int, int]) -> np.ndarray:
+    """The affine map (3, 3) taking a pixel (u, v, 1) of an image resized to ``resized`` (height, width) back
+    to its pixel of the ``source`` (height, width) image it was resized from (``cv2.resize``, OpenCV's pixel
+    centres at integers): pixel u covers source pixels around (u + 0.5) s - 0.5, each side by its own factor
+    s (the two sides round to whole pixels differently)."""
+    sy, sx = source[0] / resized[0], source[1] / resized[1]
+    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+
+
 def facing_camera(rvec: np.ndarray, tvec: np.ndarray, X: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Whether each object point X (N, 3) with outward ``normals`` (N, 3) faces the camera under the pose
     (its normal points to the camera's side of its tangent plane); True where the normal is unknown (0)."""

@@ -14,7 +14,7 @@ import numpy as np
 
 from common.detect.config import ExtractionConfig
 from common.detect.features import Features, extract_features, to_gray
-from common.detect.geometry import BOX_FACE_NAMES, box_faces, rvec_to_matrix
+from common.detect.geometry import BOX_FACE_NAMES, box_faces, resized_to_source, rvec_to_matrix
 from common.models.database import Face, Model
 from common.scenes.render import Cylinder, Placement, look_at, ray_cylinder, render_objects  # render draws in this module's frames
 
@@ -62,11 +62,8 @@ def scaled_views(gray: np.ndarray, scales: tuple[float, ...] = VIEW_SCALES):
     h, w = gray.shape[:2]
     for s in scales:
         size = (max(8, int(round(w * s))), max(8, int(round(h * s))))
-        fx, fy = size[0] / w, size[1] / h
         view = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-        valid = np.ones(view.shape[:2], bool)
-        back = np.array([[1 / fx, 0, 0.5 / fx - 0.5], [0, 1 / fy, 0.5 / fy - 0.5]])  # x = (x' + 0.5) / f - 0.5
-        yield view, valid, back
+        yield view, np.ones(view.shape[:2], bool), resized_to_source(view.shape, gray.shape)[:2]
 
 
 def view_features(gray: np.ndarray, config: ExtractionConfig = ExtractionConfig(),

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.detect.geometry import box_corners
+from common.detect.geometry import box_corners, resized_to_source
 
 NATIVE_SUFFIX = ".moped.npz"
 XML_SUFFIX = ".moped.xml"
@@ -71,10 +71,7 @@ class Face:
         import cv2
         small = cv2.resize(image, (max(8, round(image.shape[1] * f)), max(8, round(image.shape[0] * f))),
                            interpolation=cv2.INTER_AREA)
-        sx, sy = image.shape[1] / small.shape[1], image.shape[0] / small.shape[0]
-        # small pixel (u, v) covers image pixels around ((u + 0.5) sx - 0.5, (v + 0.5) sy - 0.5)
-        scale = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
-        return cls(small, np.asarray(to_model, np.float64) @ scale)
+        return cls(small, np.asarray(to_model, np.float64) @ resized_to_source(small.shape, image.shape))
 
 
 @dataclass
