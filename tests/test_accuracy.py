@@ -36,8 +36,8 @@ def held_out(tmp_path_factory):
     return {r["condition"]: r for r in rows}
 
 
-@pytest.mark.xfail(strict=True, reason="seed 1000 reports 20 cards, one of them 15 degrees off a card 23% visible "
-                                       "(0.95); held-out seeds 1101-1124 together 0.996 (README, Accuracy)")
+@pytest.mark.xfail(strict=True, reason="seed 1000 reports 21 cards, one of them 15 degrees off a card 23% visible "
+                                       "(0.952); held-out seeds 1125-1148 together: README, Accuracy")
 def test_held_out_cards_at_least_80px_are_reported_with_precision_0_99(held_out):
     r = held_out[CARDS_80]
     assert r["detections"] >= 10 and r["precision"] >= 0.99
@@ -48,8 +48,6 @@ def test_held_out_boxes_and_cans_are_reported_within_1cm_3deg_with_precision_0_9
     assert r["detections"] >= 8 and r["precision"] >= 0.98
 
 
-@pytest.mark.xfail(strict=True, reason="seed 1000 finds 17 of its 19 cards (0.89); held-out seeds 1101-1124 "
-                                       "together find 0.97, 427 of 440 (README, Accuracy)")
 def test_held_out_cards_at_least_80px_are_found_with_recall_0_9(held_out):
     assert held_out[CARDS_80]["recall"] >= 0.9
 
@@ -261,9 +259,25 @@ def test_a_pose_fixed_on_its_face_takes_the_guided_matches_but_is_not_refitted_o
     h = Hypothesis(0, *refine_pose(matches.xyz.astype(float), matches.xy.astype(float), K, rvec, tvec, 100),
                    np.arange(12))
     verified, kept = verify_poses(features, db, matches, [h], K, DetectorConfig().fine, VerificationConfig(),
-                                  MatchingConfig().same_point_m, fixed=[True])
+                                  MatchingConfig().same_point_m, faces=[np.zeros((6, 6))])
     assert len(kept) == 1 and len(set(verified.query[kept[0].support].tolist())) >= 72
     assert np.array_equal(kept[0].rvec, h.rvec) and np.array_equal(kept[0].tvec, h.tvec)
+
+
+def test_a_pose_aligned_on_a_face_is_judged_by_its_points_and_its_pixels_together():
+    """10 points on a 2 x 2 cm patch of a label 1.5 m away leave its depth free by more than
+    ``max_position_sigma``: the pose aligned on a face that knows nothing of it (zero information) is
+    dropped; aligned on one whose pixels fix it to 0.1 mm, it is kept, exactly as it came."""
+    K, db, features, rvec, tvec = _label_scene(np.random.default_rng(5), 10, 1.5, 0.02, 30.0)
+    matches = _matches_of(db, features, np.arange(10))
+    r, t = refine_pose(matches.xyz.astype(float), matches.xy.astype(float), K, rvec, tvec, 100)
+    assert pose_uncertainty(matches.xyz.astype(float), matches.xy.astype(float), K, r, t)[0] > 0.02 * t[2]
+    kept = {}
+    for name, information in (("blind", np.zeros((6, 6))), ("sharp", np.eye(6) / 1e-4 ** 2)):
+        kept[name] = verify_poses(features, db, matches, [Hypothesis(0, r, t, np.arange(10))], K, DetectorConfig().fine,
+                                  VerificationConfig(), MatchingConfig().same_point_m, faces=[information])[1]
+    assert kept["blind"] == [] and len(kept["sharp"]) == 1
+    assert np.array_equal(kept["sharp"][0].rvec, r) and np.array_equal(kept["sharp"][0].tvec, t)
 
 
 def test_verification_drops_a_pose_its_points_leave_free_and_keeps_a_determined_one():

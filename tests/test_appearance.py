@@ -8,7 +8,8 @@ from bench.scenes import Card, Nuisance, card_face, render
 from common.detect.appearance import FaceAlignment, appearance_evidence, resolve_plane_poses
 from common.detect.camera import Camera, pinhole_crop
 from common.detect.config import DetectorConfig
-from common.detect.geometry import midpoint_pose, project_points, rotation_angle_deg, rvec_to_matrix
+from common.detect.geometry import (midpoint_pose, project_points, rotation_angle_deg, rvec_to_matrix,
+                                    turn_per_rvec)
 from common.detect.matching import Matches
 from common.detect.pose import Hypothesis, keypoint_evidence, plane_mirror, refine_pose
 from common.models.builders import build_planar_model
@@ -81,13 +82,13 @@ def test_resolve_plane_poses_keeps_the_pose_the_face_supports_aligned_on_it_and_
     plain = Hypothesis(0, rvec, tvec, support, 2.0)
     db = ModelDatabase([model])
     matches = card_matches(model, rvec, tvec)
-    resolved, aligned = resolve_plane_poses([wrong_first, plain], db, matches, gray, CAMERA, FINE)
-    assert [h.score for h in resolved] == [3.0, 2.0] and aligned == [True, False]
+    resolved, faces = resolve_plane_poses([wrong_first, plain], db, matches, gray, CAMERA, FINE)
+    assert [h.score for h in resolved] == [3.0, 2.0] and faces[0].shape == (6, 6) and faces[1] is None
     assert rotation_angle_deg(rvec_to_matrix(resolved[0].rvec), rvec_to_matrix(rvec)) < 1.0
     assert np.linalg.norm(resolved[0].tvec - tvec) < 0.01 * tvec[2]
     assert len(resolved[0].mirror) == 0 and resolved[1] is plain
     faceless = ModelDatabase([Model("card", model.points, model.descriptors, model.bbox, normals=model.normals)])
-    assert resolve_plane_poses([wrong_first, plain], faceless, matches, gray, CAMERA, FINE) == ([plain], [False])
+    assert resolve_plane_poses([wrong_first, plain], faceless, matches, gray, CAMERA, FINE) == ([plain], [None])
     assert resolve_plane_poses([wrong_first], db, matches, None, CAMERA, FINE) == ([], [])
 
 
@@ -135,14 +136,14 @@ def test_a_nearly_face_on_cards_undecided_poses_give_their_midpoint_nearer_the_t
     matches = card_matches(model, rvec, tvec, noise_px=1.5)
     support = np.arange(0, len(model.points), len(model.points) // 12)
     h = Hypothesis(0, pose[:3], pose[3:], support, 3.0, mirror=other)
-    evidence, on_face, other_on_face = appearance_evidence(gray, model.faces[0], CAMERA, pose, other)
+    evidence, on_face, other_on_face, _ = appearance_evidence(gray, model.faces[0], CAMERA, pose, other)
     evidence += keypoint_evidence(matches.xyz[support].astype(np.float64), matches.xy[support].astype(np.float64),
                                   CAMERA.K, pose, other, FINE)
     assert abs(evidence) < MIN_EVIDENCE
     assert 1.0 < rotation_angle_deg(rvec_to_matrix(on_face[:3]), rvec_to_matrix(other_on_face[:3])) < 2 * FINE.max_ambiguity_deg
-    resolved, aligned = resolve_plane_poses([h], ModelDatabase([model]), matches, gray, CAMERA, FINE)
+    resolved, faces = resolve_plane_poses([h], ModelDatabase([model]), matches, gray, CAMERA, FINE)
     middle = midpoint_pose(on_face, other_on_face)
-    assert aligned == [True] and np.allclose(np.r_[resolved[0].rvec, resolved[0].tvec], middle)
+    assert faces[0] is not None and np.allclose(np.r_[resolved[0].rvec, resolved[0].tvec], middle)
     for start in (on_face, other_on_face):
         assert rotation_angle_deg(rvec_to_matrix(middle[:3]), rvec_to_matrix(start[:3])) <= FINE.max_ambiguity_deg
     error = rotation_angle_deg(rvec_to_matrix(resolved[0].rvec), rvec_to_matrix(rvec))
@@ -159,8 +160,8 @@ def test_a_mirror_within_max_ambiguity_deg_that_nothing_decides_leaves_the_keypo
     support = np.arange(len(model.points))
     near = Hypothesis(0, rvec, tvec, support, 3.0, mirror=np.concatenate(card_pose(-4.0, 80.0)))
     far = Hypothesis(0, rvec, tvec, support, 3.0, mirror=np.concatenate(card_pose(-26.0, 80.0)))
-    resolved, aligned = resolve_plane_poses([near, far], faceless, matches, None, CAMERA, FINE)
-    assert aligned == [False] and len(resolved) == 1 and len(resolved[0].mirror) == 0
+    resolved, faces = resolve_plane_poses([near, far], faceless, matches, None, CAMERA, FINE)
+    assert faces == [None] and len(resolved) == 1 and len(resolved[0].mirror) == 0
     assert np.array_equal(resolved[0].rvec, rvec) and np.array_equal(resolved[0].tvec, tvec)
 
 
@@ -231,3 +232,32 @@ def test_the_face_alignments_jacobian_is_the_derivative_of_its_residuals(card):
         numeric = (ends[0] - ends[1]) / (2 * eps)
         assert np.linalg.norm(J[:, k] - numeric) < 0.1 * np.linalg.norm(numeric), k
         assert np.corrcoef(J[:, k], numeric)[0, 1] > 0.99, k
+
+
+def test_the_faces_information_predicts_the_spread_of_the_positions_aligned_on_noisy_renders(card):
+    """A 120 px card tilted 35 degrees rendered 20 times with independent blur, noise, JPEG and light, each
+    aligned on its pixels from the true pose: the spread of the aligned positions along their worst
+    direction is what ``FaceAlignment.information`` predicts from one render, within 30% (it takes the cells
+    as the independent samples; JPEG and blur correlate neighbouring pixels)."""
+    face, model = card
+    rvec, tvec = card_pose(35.0, 120.0)
+    pose = np.concatenate([rvec, tvec])
+    fitted, predicted = [], []
+    for seed in range(20):
+        gray = cv2.cvtColor(scene(face, rvec, tvec, seed=100 + seed), cv2.COLOR_BGR2GRAY)
+        alignment = FaceAlignment(gray, model.faces[0], CAMERA, [pose])
+        aligned = alignment.refine(pose)[1]
+        fitted.append(aligned)
+        predicted.append(np.sqrt(np.linalg.eigvalsh(np.linalg.inv(alignment.information(aligned))[3:, 3:])[-1]))
+    spread = np.sqrt(np.linalg.eigvalsh(np.cov(np.array(fitted)[:, 3:].T))[-1])
+    assert 0.7 < np.median(predicted) / spread < 1.3, (np.median(predicted), spread)
+
+
+def test_turn_per_rvec_takes_a_rotation_vectors_step_to_the_left_turn_it_makes():
+    """R(rvec + d) R(rvec)^T, composed by scipy, is the turn ``turn_per_rvec(rvec) @ d`` to first order."""
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(0)
+    for rvec in [np.zeros(3), *rng.normal(0, 1.2, (10, 3))]:
+        d = rng.normal(0, 1e-5, 3)
+        turn = (Rotation.from_rotvec(rvec + d) * Rotation.from_rotvec(rvec).inv()).as_rotvec()
+        assert np.linalg.norm(turn - turn_per_rvec(rvec) @ d) < 1e-4 * np.linalg.norm(d)

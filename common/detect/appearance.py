@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from common.detect.camera import Camera, pinhole_crop
-from common.detect.geometry import matrix_to_rvec, midpoint_pose, rvec_angle_deg, rvec_to_matrix
+from common.detect.geometry import matrix_to_rvec, midpoint_pose, rvec_angle_deg, rvec_to_matrix, turn_per_rvec
 from common.detect.config import RansacConfig
 from common.detect.matching import Matches
 from common.detect.pose import Hypothesis, keypoint_evidence
@@ -198,6 +198,18 @@ class FaceAlignment:
         r, J = self.fit_out(seen), self.fit_out(J)
         return float(r @ r), r, J
 
+    def information(self, pose: np.ndarray) -> np.ndarray:
+        """What the compared pixels know of ``pose`` (6,: rvec, tvec; refined on them): the inverse of its
+        covariance (6, 6, in rvec and tvec steps), with the cells as the independent samples (as
+        ``cell_slope_evidence`` takes them): the sandwich A^-1 B A^-1, A = J^T J over the pixels, B the sum
+        over the cells of (J_c^T r_c)(J_c^T r_c)^T, which holds however the pixels of a cell correlate
+        (cluster-robust covariance: H. White, Econometrica 48, 1980), times m / (m - 6) for m cells."""
+        _, r, J = self.linearize(rvec_to_matrix(np.asarray(pose[:3], np.float64)), np.asarray(pose[3:], np.float64))
+        J[:, :3] = J[:, :3] @ turn_per_rvec(pose[:3])
+        G = np.stack([np.bincount(self.cell, J[:, k] * r, self.cells) for k in range(6)], 1)[self.n > 0]
+        A = J.T @ J
+        return A @ np.linalg.pinv(G.T @ G * len(G) / max(len(G) - 6, 1)) @ A
+
     def refine(self, pose: np.ndarray, iterations: int = 60) -> tuple[float, np.ndarray, np.ndarray]:
         """``pose`` (6,: rvec, tvec) refined on the pixels by Levenberg-Marquardt: (sum of squared
         residuals, pose, residuals). It stops when a step lowers the cost by under ``CONVERGED`` of it: a
@@ -240,7 +252,8 @@ def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.n
     independent samples. Cells that look like the face under neither pose (``FaceAlignment.unoccluded``:
     an occluder) are left out first (a cell only one pose explains is the evidence sought); after the first
     fits, so are pixels the better fit leaves more than three robust sigmas off (a highlight), and both
-    poses are refined again without them. Returns (evidence, ``pose`` refined, ``other`` refined)."""
+    poses are refined again without them. Returns (evidence, ``pose`` refined, ``other`` refined, the
+    alignment)."""
     alignment = FaceAlignment(gray, face, camera, [pose, other])
     seen = int(np.count_nonzero(alignment.textured))
     alignment.keep(alignment.unoccluded(pose) | alignment.unoccluded(other))
@@ -259,7 +272,7 @@ def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.n
             outliers[alignment.pixels] = np.abs(best[2]) > 3.0 * max(sigma, 1e-6)
             alignment.keep(alignment.pixels & ~outliers)
     evidence = cell_slope_evidence(alignment, fits[0][2], fits[1][2], min_cells)
-    return None if evidence is None else (evidence, fits[0][1], fits[1][1])
+    return None if evidence is None else (evidence, fits[0][1], fits[1][1], alignment)
 
 
 def cell_slope_evidence(alignment: FaceAlignment, r_pose: np.ndarray, r_other: np.ndarray,
@@ -293,27 +306,29 @@ def plane_face(db: ModelDatabase, h: Hypothesis, points: np.ndarray) -> Face | N
 
 def resolve_plane_poses(hypotheses: list[Hypothesis], db: ModelDatabase, matches: Matches,
                         gray: np.ndarray | None, camera: Camera,
-                        config: RansacConfig) -> tuple[list[Hypothesis], list[bool]]:
+                        config: RansacConfig) -> tuple[list[Hypothesis], list[np.ndarray | None]]:
     """The hypotheses, each two-fold ambiguous one (``mirror`` set) replaced by a pose its face's pixels
     give (``decide_plane_pose``); where nothing decides (no face, no image, too little of the face seen,
     or two poses too far apart for either to stand for both), by the keypoints' pose when its mirror lies
     within ``config.max_ambiguity_deg`` of it, and by neither otherwise. ``gray`` is the frame as it comes
-    from ``camera``. Returns the hypotheses and, for each, whether its pose is one the face gave."""
-    out, aligned = [], []
+    from ``camera``. Returns the hypotheses and, for each pose the face gave, what its pixels know of it
+    (``FaceAlignment.information``; None for the others)."""
+    out, faces = [], []
     for h in hypotheses:
         decided = decide_plane_pose(h, db, matches, gray, camera, config) if len(h.mirror) else None
         if decided is not None:
-            out.append(decided)
-            aligned.append(True)
+            out.append(decided[0])
+            faces.append(decided[1])
         elif len(h.mirror) == 0 or rvec_angle_deg(h.rvec, h.mirror[:3]) <= config.max_ambiguity_deg:
             out.append(h if len(h.mirror) == 0 else replace(h, mirror=np.zeros(0)))
-            aligned.append(False)
-    return out, aligned
+            faces.append(None)
+    return out, faces
 
 
 def decide_plane_pose(h: Hypothesis, db: ModelDatabase, matches: Matches, gray: np.ndarray | None,
-                      camera: Camera, config: RansacConfig) -> Hypothesis | None:
-    """The pose of ``h``'s plane its face's pixels give: both poses are aligned on the face
+                      camera: Camera, config: RansacConfig) -> tuple[Hypothesis, np.ndarray] | None:
+    """The pose of ``h``'s plane its face's pixels give, and what they know of it
+    (``FaceAlignment.information``): both poses are aligned on the face
     (``appearance_evidence``), and the one the evidence of its keypoints (``pose.keypoint_evidence``) and
     of its pixels together support by at least ``config.min_evidence`` is kept (two log-likelihood ratios
     of nearly independent measurements, so they add). When neither is, but the two aligned poses lie
@@ -328,7 +343,7 @@ def decide_plane_pose(h: Hypothesis, db: ModelDatabase, matches: Matches, gray: 
     compared = appearance_evidence(gray, face, camera, pose, h.mirror)
     if compared is None:  # not this face, or too little of it
         return None
-    evidence, on_face, mirror_on_face = compared
+    evidence, on_face, mirror_on_face, alignment = compared
     evidence += keypoint_evidence(matches.xyz[h.support].astype(np.float64),
                                   matches.xy[h.support].astype(np.float64), camera.K, pose, h.mirror, config)
     if abs(evidence) >= config.min_evidence:
@@ -337,5 +352,4 @@ def decide_plane_pose(h: Hypothesis, db: ModelDatabase, matches: Matches, gray: 
         kept = midpoint_pose(on_face, mirror_on_face)
     else:
         return None
-    return Hypothesis(h.model, kept[:3].copy(), kept[3:].copy(), h.support, h.score)
-
+    return Hypothesis(h.model, kept[:3].copy(), kept[3:].copy(), h.support, h.score), alignment.information(kept)

@@ -164,7 +164,8 @@ class VerificationConfig:
     the pose's own matches; it is then refitted. A pose is dropped when one standard deviation of its position's first-order
     covariance, in the worst direction, exceeds ``max_position_sigma`` of its distance (a single camera
     measures depth relative to it; ``pose.pose_uncertainty``; 0 turns this off): the object is there, but
-    its points do not say where.
+    its points do not say where. A pose aligned on its face is judged by its points and its face's pixels
+    together.
     """
     guided: bool = True
     guided_above: float = 0.005

@@ -41,6 +41,18 @@ def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def turn_per_rvec(rvec: np.ndarray) -> np.ndarray:
+    """The left Jacobian of SO(3) at ``rvec`` (3, 3): a step d in the rotation vector turns the rotation by
+    w = J d on the left, R(rvec + d) = R(J d) R(rvec) to first order (T. Barfoot, "State Estimation for
+    Robotics", 2017, section 7.1.5). It maps a Jacobian in left turns to one in rvec steps."""
+    phi = np.asarray(rvec, np.float64).reshape(3)
+    theta = float(np.linalg.norm(phi))
+    P = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
+    if theta < 1e-8:
+        return np.eye(3) + 0.5 * P
+    return np.eye(3) + (1 - np.cos(theta)) / theta ** 2 * P + (theta - np.sin(theta)) / theta ** 3 * (P @ P)
+
+
 def rvec_angle_deg(rvec_a: np.ndarray, rvec_b: np.ndarray) -> float:
     """The angle (degrees) of the rotation between two rotation vectors."""
     return rotation_angle_deg(rvec_to_matrix(rvec_a), rvec_to_matrix(rvec_b))

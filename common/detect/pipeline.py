@@ -96,16 +96,16 @@ def final_objects(db: ModelDatabase, features: Features, matches: Matches, fine:
                   gray: np.ndarray | None) -> list[Detection]:
     """Step 7 on the fine pass's hypotheses: ``resolve_plane_poses`` (on the frame's grayscale image
     ``gray``; None drops every two-fold ambiguous plane), ``filter_poses``, then ``verify_poses`` (which
-    leaves the poses aligned on a face as they are), as
+    leaves the poses aligned on a face as they are, and weighs what the face's pixels know of them), as
     detections (the in-process pipeline and the filtering stage both end a frame here)."""
     K = camera.K
-    fine, aligned = resolve_plane_poses(fine, db, matches, gray, camera, config.fine)
+    fine, faces = resolve_plane_poses(fine, db, matches, gray, camera, config.fine)
     final = filter_poses(matches, fine, K, config.filter, corners)
-    on_face = [h for h, a in zip(fine, aligned) if a]
-    fixed = [any(h.model == a.model and np.array_equal(h.rvec, a.rvec) and np.array_equal(h.tvec, a.tvec)
-                 for a in on_face) for h in final]  # filtering copies the poses it keeps
+    on_face = [(h, f) for h, f in zip(fine, faces) if f is not None]
+    known = [next((f for a, f in on_face if h.model == a.model and np.array_equal(h.rvec, a.rvec)
+                   and np.array_equal(h.tvec, a.tvec)), None) for h in final]  # filtering copies the poses it keeps
     verified, final = verify_poses(features, db, matches, final, K, config.fine, config.verification,
-                                   config.matching.same_point_m, fixed)
+                                   config.matching.same_point_m, known)
     return to_detections(db, verified, final, K, config.fine.max_error_sq)
 
 

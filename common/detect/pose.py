@@ -138,7 +138,7 @@ def other_plane_pose(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, candidates:
 
 
 def pose_uncertainty(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.ndarray,
-                     tvec: np.ndarray) -> tuple[float, float]:
+                     tvec: np.ndarray, information: np.ndarray | None = None) -> tuple[float, float]:
     """How well the points ``xyz`` -> ``xy`` determine the pose ``rvec``, ``tvec`` optimised on them:
     (position sigma in metres, rotation sigma in degrees), each the standard deviation along the worst
     direction of the pose's covariance to first order, sigma^2 (J^T J)^-1 (J: the reprojection's Jacobian
@@ -146,14 +146,19 @@ def pose_uncertainty(xyz: np.ndarray, xy: np.ndarray, K: np.ndarray, rvec: np.nd
     counts the consensus points near the error bound in full, as their pull on the pose does; R. Hartley,
     A. Zisserman, "Multiple View Geometry", 2nd ed., sections 5.1-5.2). Few points on a small patch leave
     the depth along the line of sight, or a rotation, free within the noise: the pose then fits its points
-    and is still centimetres off. Each keypoint position counts once (``one_per_position``)."""
+    and is still centimetres off. Each keypoint position counts once (``one_per_position``). ``information``
+    (6, 6, in rvec and tvec steps) is what an independent measurement of the same pose knows of it (a
+    face's pixels, ``appearance.FaceAlignment.information``): the inverse covariances add."""
     xyz, xy = one_per_position(xyz, xy, K, rvec, tvec)
     proj, J = cv2.projectPoints(xyz.astype(np.float64), np.asarray(rvec, np.float64).reshape(3, 1),
                                 np.asarray(tvec, np.float64).reshape(3, 1), K, None)
     J = J[:, :6]
     residuals = (proj.reshape(-1, 2) - xy).ravel()
     variance = float(residuals @ residuals) / max(len(residuals) - 6, 1)
-    cov = variance * np.linalg.pinv(J.T @ J)
+    if information is None:
+        cov = variance * np.linalg.pinv(J.T @ J)
+    else:
+        cov = np.linalg.pinv(J.T @ J / max(variance, 1e-12) + information)
     position = float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:])[-1], 0.0)))
     rotation = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0))))
     return position, rotation

@@ -10,7 +10,11 @@ those facing the camera and projecting within the fine pass's error bound of it,
 test against the next different point there and is no farther in descriptor space than the farthest match
 the pose was found with. The pose is then refitted on its old and new points (``pose.consensus_refine``,
 the same bound), and kept when ``pose.pose_uncertainty`` leaves its position within
-``max_position_sigma`` of its distance.
+``max_position_sigma`` of its distance. A pose aligned on its face's pixels (step 7's
+``appearance.resolve_plane_poses``) is judged by its points and its pixels together, their information
+matrices added (``appearance.FaceAlignment.information``): the pixels fix it where a few keypoints on a
+patch of the face do not (a 98 px card 58 degrees from face-on, 11 keypoints on a 15 px patch, its face
+aligned 1.1% of its distance off: its keypoints alone left it free by 3.1% and dropped it).
 
 Where the models know their surface normals (the builders' models), a point on a surface the pose turns
 away from the camera cannot be seen: such a match is no evidence for the pose, and the pose is refitted
@@ -84,14 +88,14 @@ def guided_matches(keypoints: cKDTree, unit: np.ndarray, db: ModelDatabase, h: H
 
 def verify_pose(h: Hypothesis, frame: "GuidedSearch", db: ModelDatabase, matches: Matches,
                 K: np.ndarray, fine: RansacConfig, config: VerificationConfig,
-                same_point_m: float, fixed: bool = False) -> tuple[Hypothesis, np.ndarray, np.ndarray] | None:
+                same_point_m: float, face: np.ndarray | None = None) -> tuple[Hypothesis, np.ndarray, np.ndarray] | None:
     """One hypothesis verified (``verify_poses``): (the refitted hypothesis, its guided matches' feature
     indices and database rows), or None when it is dropped. The hypothesis' support is its own matches.
     Only a pose its own inliers leave freer than ``config.guided_above`` of its distance looks for more
-    points: one determined better than that moves within its noise (and costs 1-2 ms a pose). A ``fixed``
-    pose (aligned on its face's pixels, which fix it better than its keypoints) is judged and given its
-    guided matches, but not refitted."""
-    rvec, tvec, support = h.rvec, h.tvec, h.support
+    points: one determined better than that moves within its noise (and costs 1-2 ms a pose). A pose
+    aligned on its face's pixels (``face``: what they know of it, ``FaceAlignment.information``) is given
+    its guided matches but not refitted, and judged by its points and its pixels together."""
+    rvec, tvec, support, fixed = h.rvec, h.tvec, h.support, face is not None
     seen = facing_camera(rvec, tvec, matches.xyz[support], db.normals[matches.row[support]])
     support = support[seen]  # not the matches on surfaces turned away
     if not (fixed or seen.all()):  # refit on the rest
@@ -105,7 +109,7 @@ def verify_pose(h: Hypothesis, frame: "GuidedSearch", db: ModelDatabase, matches
     inliers = support[err < fine.max_error_sq]
     xyz, xy = matches.xyz[inliers].astype(np.float64), matches.xy[inliers].astype(np.float64)
     query = row = np.zeros(0, np.int64)
-    position, _ = pose_uncertainty(xyz, xy, K, rvec, tvec)
+    position, _ = pose_uncertainty(xyz, xy, K, rvec, tvec, face)
     if config.guided and len(inliers) and position > config.guided_above * float(np.linalg.norm(tvec)):
         features, (keypoints, unit) = frame.features, frame.get()
         own = descriptor_distances_sq(unit, db.descriptors, matches.query[inliers], matches.row[inliers])
@@ -123,7 +127,7 @@ def verify_pose(h: Hypothesis, frame: "GuidedSearch", db: ModelDatabase, matches
         rvec, tvec, consensus = refined
         guided = consensus[consensus >= len(inliers)] - len(inliers)
         query, row, xyz, xy = query[guided], row[guided], xyz[consensus], xy[consensus]
-        position, _ = pose_uncertainty(xyz, xy, K, rvec, tvec)
+        position, _ = pose_uncertainty(xyz, xy, K, rvec, tvec, face)
     if 0 < config.max_position_sigma * float(np.linalg.norm(tvec)) < position:
         return None
     return Hypothesis(h.model, rvec, tvec, support, h.score), query, row
@@ -144,16 +148,17 @@ class GuidedSearch:
 
 def verify_poses(features: Features, db: ModelDatabase, matches: Matches, hypotheses: list[Hypothesis],
                  K: np.ndarray, fine: RansacConfig, config: VerificationConfig,
-                 same_point_m: float, fixed: list[bool] | None = None) -> tuple[Matches, list[Hypothesis]]:
+                 same_point_m: float, faces: list[np.ndarray | None] | None = None) -> tuple[Matches, list[Hypothesis]]:
     """Each final hypothesis with guided matches added (``guided_matches``; off when ``config.guided`` is
-    false), refitted unless ``fixed`` says so, and kept when determined (``verify_pose``). Returns the frame's
+    false), refitted unless aligned on a face (``faces``: what its pixels know of each pose, or None), and
+    kept when determined (``verify_pose``). Returns the frame's
     matches with the guided ones appended (each kept hypothesis' ``support`` indexes them) and the kept
     hypotheses, in their order. (A thread pool over the hypotheses was measured no faster: most of the work
     holds the GIL.)"""
     args = (GuidedSearch(features), db, matches, K, fine, config, same_point_m)
-    fixed = fixed or [False] * len(hypotheses)
+    faces = faces or [None] * len(hypotheses)
     kept, queries, rows, count = [], [matches.query], [matches.row], len(matches)
-    for result in (verify_pose(h, *args, f) for h, f in zip(hypotheses, fixed)):
+    for result in (verify_pose(h, *args, f) for h, f in zip(hypotheses, faces)):
         if result is None:
             continue
         h, query, row = result
