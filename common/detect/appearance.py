@@ -14,7 +14,8 @@ kept when their sum reaches the keypoints' bound (``min_evidence``); a plane nea
 aligned poses stay near each other, gets their midpoint; neither is reported otherwise, or when the model
 has no face (``resolve_plane_poses``). Cells that look like the face under neither pose (an occluder) take
 no part, nor do cells printed blank, which look like nothing. The print is compared through the blur
-that explains the image best (``FaceAlignment.match_blur``).
+that explains the image best (``FaceAlignment.match_blur``), and only where the camera blurred in nothing
+from beyond the face's outline (``FaceAlignment.within_print``).
 """
 from __future__ import annotations
 
@@ -95,6 +96,17 @@ class FaceAlignment:
         self.to_model = face.to_model @ S
         self.keep(inside)
         self.match_blur(poses)
+        self.keep(self.pixels & self.within_print())
+
+    def within_print(self) -> np.ndarray:
+        """The template pixels (a mask) more than half a pixel and two blur sigmas (``blur``, image px)
+        inside the face's outline: nearer it, the camera blurred in whatever lies beyond the face, which the
+        template does not hold, and a pose a fraction of a pixel off moves the outline across those pixels."""
+        rim = int(np.ceil((0.5 + 2.0 * self.blur) * self.per_px))
+        h, w = self.template.shape
+        out = np.zeros((h, w), bool)
+        out[rim:h - rim, rim:w - rim] = True
+        return out
 
     def match_blur(self, poses: list[np.ndarray]) -> None:
         """Blur the template as the camera blurred the face: by whichever of ``BLURS`` lets it explain the
@@ -251,8 +263,9 @@ def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.n
     about ``CELL`` image pixels a side, whatever the template's resolution, so that each holds as many
     independent samples. Cells that look like the face under neither pose (``FaceAlignment.unoccluded``:
     an occluder) are left out first (a cell only one pose explains is the evidence sought); after the first
-    fits, so are pixels the better fit leaves more than three robust sigmas off (a highlight), and both
-    poses are refined again without them. Returns (evidence, ``pose`` refined, ``other`` refined, the
+    fits, so are pixels both fits leave more than three robust sigmas off (a highlight; a pixel only one
+    fit leaves so far is evidence too, and the better first fit's outliers alone tilted the second fits its
+    way), and both poses are refined again without them. Returns (evidence, ``pose`` refined, ``other`` refined, the
     alignment)."""
     alignment = FaceAlignment(gray, face, camera, [pose, other])
     seen = int(np.count_nonzero(alignment.textured))
@@ -265,11 +278,13 @@ def appearance_evidence(gray: np.ndarray, face: Face, camera: Camera, pose: np.n
             return None
         fits = [alignment.refine(p) for p in starts]
         starts = [f[1] for f in fits]
-        best = min(fits, key=lambda f: f[0])
         if not robust:
-            sigma = 1.4826 * float(np.median(np.abs(best[2] - np.median(best[2]))))
+            off = np.ones(int(np.count_nonzero(alignment.pixels)), bool)
+            for f in fits:
+                sigma = 1.4826 * float(np.median(np.abs(f[2] - np.median(f[2]))))
+                off &= np.abs(f[2]) > 3.0 * max(sigma, 1e-6)
             outliers = np.zeros(alignment.pixels.shape, bool)
-            outliers[alignment.pixels] = np.abs(best[2]) > 3.0 * max(sigma, 1e-6)
+            outliers[alignment.pixels] = off
             alignment.keep(alignment.pixels & ~outliers)
     evidence = cell_slope_evidence(alignment, fits[0][2], fits[1][2], min_cells)
     return None if evidence is None else (evidence, fits[0][1], fits[1][1], alignment)
