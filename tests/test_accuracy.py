@@ -37,7 +37,7 @@ def held_out(tmp_path_factory):
 
 
 @pytest.mark.xfail(strict=True, reason="seed 1000 reports 21 cards, one of them 15 degrees off a card 23% visible "
-                                       "(0.952); held-out seeds 1125-1148 together: README, Accuracy")
+                                       "(0.952); held-out seeds 1125-1148 together 0.994, 482 of 485 (README, Accuracy)")
 def test_held_out_cards_at_least_80px_are_reported_with_precision_0_99(held_out):
     r = held_out[CARDS_80]
     assert r["detections"] >= 10 and r["precision"] >= 0.99
